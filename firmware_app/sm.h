@@ -1,0 +1,165 @@
+/*
+ * nanonav onboard state machine (paper Section III-A), synchronised with the
+ * OCU, which is its master: the OCU commands, the drone reports.
+ *
+ *   ground --takeoff--> (climb) --height reached--> hovering --start--> ready
+ *   hovering/ready/climb --stop--> stopping --landed--> ground
+ *   any --emergency--> ground, motors off at once
+ *
+ * The state machine owns the planner and the uplink decoding, so that the
+ * firmware, the tests and the simulator run the same logic: app_main.c only
+ * moves packets, reads the estimate and applies the setpoint that sm_step()
+ * passes out. Pure code: time (ms, wrapping uint32) and inputs are passed in.
+ *
+ * Failsafes (times configurable):
+ *  - no DETECTION for perception_timeout_ms while ready: hold position (the
+ *    planner must not fly blind); it resumes with the next DETECTION.
+ *  - no valid uplink packet at all for link_timeout_ms while airborne: land.
+ * A command that is not valid in the current state is refused: nothing
+ * changes, and STATE reports SM_RESULT_REFUSED_STATE for its sequence number.
+ */
+#ifndef NANONAV_SM_H
+#define NANONAV_SM_H
+
+#include <stdbool.h>
+#include <stddef.h>
+#include <stdint.h>
+
+#include "nav_protocol.h"
+#include "planner.h"
+
+/* The states the OCU and the drone share, numbered as on the wire. */
+typedef enum {
+  SM_STATE_GROUND = 0,   /* on the ground (climbing: still ground, AIRBORNE flag) */
+  SM_STATE_HOVERING = 1, /* at the nominal height, holding, waiting for start */
+  SM_STATE_READY = 2,    /* the planner drives towards the waypoints */
+  SM_STATE_STOPPING = 3  /* landing */
+} sm_state_t;
+
+/* What app_main.c must command on this tick. */
+typedef enum {
+  SM_SETPOINT_NONE = 0,       /* send nothing: the app leaves the commander alone */
+  SM_SETPOINT_CLIMB = 1,      /* position (x, y, z, yaw), z ramping up */
+  SM_SETPOINT_HOLD = 2,       /* position (x, y, z, yaw) */
+  SM_SETPOINT_VELOCITY = 3,   /* body velocity (vx, vy), yaw rate, height z */
+  SM_SETPOINT_LAND = 4,       /* position (x, y, z, yaw), z ramping down */
+  SM_SETPOINT_MOTORS_OFF = 5  /* stop the motors (emergency, or landed) */
+} sm_setpoint_kind_t;
+
+/* Events, reported in STATE (the latest one and a running count). */
+typedef enum {
+  SM_EVENT_NONE = 0,
+  SM_EVENT_COMMAND_ACCEPTED = 1,
+  SM_EVENT_COMMAND_REFUSED = 2,
+  SM_EVENT_HOVERING = 3,          /* takeoff height reached */
+  SM_EVENT_WAYPOINT_REACHED = 4,  /* an intermediate waypoint */
+  SM_EVENT_FINAL_REACHED = 5,     /* the last waypoint: holding on it */
+  SM_EVENT_LANDED = 6,
+  SM_EVENT_PERCEPTION_LOST = 7,   /* failsafe: holding position */
+  SM_EVENT_PERCEPTION_RESUMED = 8,
+  SM_EVENT_LINK_LOST = 9,         /* failsafe: landing */
+  SM_EVENT_EMERGENCY_STOP = 10,
+  SM_EVENT_PLAN_LOADED = 11,      /* all chunks of a plan arrived */
+  SM_EVENT_PLAN_REFUSED = 12      /* a plan too long, or sent while ready */
+} sm_event_t;
+
+/* STATE.last_cmd_result */
+typedef enum {
+  SM_RESULT_NONE = 0,           /* no command seen yet */
+  SM_RESULT_ACCEPTED = 1,
+  SM_RESULT_REFUSED_STATE = 2,  /* not valid in the current state */
+  SM_RESULT_REFUSED_NO_PLAN = 3,/* start without a loaded plan */
+  SM_RESULT_REFUSED_ARG = 4     /* takeoff height out of range */
+} sm_result_t;
+
+/* STATE.flags bits */
+#define SM_FLAG_AIRBORNE 1        /* motors running, off the ground */
+#define SM_FLAG_PERCEPTION_HOLD 2 /* holding: no detection for too long */
+#define SM_FLAG_PLAN_DONE 4       /* final waypoint reached */
+#define SM_FLAG_EMERGENCY 8       /* emergency stop latched until takeoff */
+
+typedef struct {
+  float takeoff_height;       /* nominal flight height, m (0.3) */
+  float climb_rate;           /* z ramp speed of the takeoff, m/s */
+  float land_rate;            /* z ramp speed of the landing, m/s */
+  float height_tolerance;     /* |z - height| counting as reached, m */
+  float landed_height;        /* an estimate below this is on the ground, m */
+  uint32_t perception_timeout_ms; /* ready, no DETECTION: hold (500) */
+  uint32_t link_timeout_ms;       /* airborne, no uplink: land (3000) */
+  uint32_t land_timeout_ms;   /* landing longer than this: motors off */
+  uint32_t state_period_ms;   /* STATE heartbeat even without a change */
+} sm_config_t;
+
+typedef struct {
+  float x, y, z; /* onboard estimate, m */
+  float yaw_deg; /* deg */
+} sm_pose_t;
+
+typedef struct {
+  sm_setpoint_kind_t setpoint;
+  float x, y, z, yaw_deg; /* position setpoints; z is the height for all kinds */
+  float vx, vy, yaw_rate; /* VELOCITY: body frame, m/s and deg/s (+ = left) */
+  planner_output_t plan;  /* this tick's planner output (zeros unless READY) */
+  bool send_state;        /* something changed, or the heartbeat is due */
+} sm_output_t;
+
+typedef struct {
+  sm_config_t cfg;
+  planner_t planner;
+  sm_state_t state;
+  bool climbing;        /* takeoff in progress (state is still GROUND) */
+  bool airborne;        /* motors running */
+  bool emergency;       /* latched until the next takeoff */
+  bool perception_hold; /* ready, holding for lack of detections */
+  bool has_flown;       /* ground after a flight: keep the motors off */
+  bool have_cmd;        /* last_cmd_seq is valid */
+  bool state_dirty;     /* STATE must go out on the next step */
+  uint8_t last_event;
+  uint8_t last_cmd_result;
+  uint16_t last_cmd_seq;
+  uint16_t event_count;
+  uint16_t rx_errors;
+  uint32_t last_uplink_ms;     /* any valid uplink packet */
+  uint32_t last_detection_ms;  /* any valid DETECTION */
+  uint32_t last_state_ms;      /* the last STATE heartbeat */
+  uint32_t phase_start_ms;     /* start of the climb or the landing */
+  uint32_t last_frame_seq;     /* the last frame observed */
+  bool clock_started;          /* the times above are valid */
+  float target_height;         /* height of this flight, m */
+  float ramp_z;                /* start height of the current ramp, m */
+  sm_pose_t hold;              /* where HOLD, CLIMB and LAND keep x, y, yaw */
+  /* Plan upload in progress (chunks of plan_rx_id). */
+  uint8_t plan_id;             /* id of the loaded plan */
+  uint8_t plan_rx_id;
+  uint8_t plan_rx_total;
+  uint16_t plan_rx_mask;       /* bit i: waypoint i received */
+  float plan_rx_xy[2 * PLANNER_MAX_WAYPOINTS];
+} sm_t;
+
+void sm_config_default(sm_config_t *cfg);
+
+/* SM_OK (0) or -1 if a field is non-finite or out of range. */
+int sm_config_check(const sm_config_t *cfg);
+
+/* Ground, no plan. An invalid sm configuration is replaced by the defaults;
+ * pcfg may be NULL for the planner's defaults. */
+void sm_init(sm_t *sm, const sm_config_t *cfg, const planner_config_t *pcfg);
+
+/* Feeds one uplink app-channel packet received at now_ms. Returns NAV_OK, or
+ * a NAV_ERR_* code for a malformed packet, which changes nothing but the
+ * rx_errors count. Refused commands return NAV_OK: the refusal is reported
+ * in STATE. */
+int sm_handle_packet(sm_t *sm, uint32_t now_ms, const uint8_t *buf, size_t len);
+
+/* One control tick (every 10 ms) at the onboard estimate; a non-finite pose
+ * is treated as the last good one would be: the drone holds, or lands. */
+void sm_step(sm_t *sm, uint32_t now_ms, const sm_pose_t *pose, sm_output_t *out);
+
+/* The STATE message describing the machine now. */
+void sm_state_message(const sm_t *sm, uint32_t now_ms, nav_state_t *msg);
+
+/* The PLAN message for a step's output. */
+void sm_plan_message(const sm_t *sm, uint32_t now_ms, const sm_output_t *out,
+                     nav_plan_t *msg);
+
+#endif /* NANONAV_SM_H */
