@@ -58,5 +58,11 @@ def make_ffibuilder() -> FFI:
 ffibuilder = make_ffibuilder()
 
 if __name__ == "__main__":
-    # Rebuild in place (ocu/_firmware*.so) after editing the C, without pip.
-    ffibuilder.compile(tmpdir=str(ROOT), verbose=False)
+    # Rebuild in place (ocu/_firmware*.so) after editing the C, without pip;
+    # objects stay in build/ so none lands beside the firmware sources.
+    import shutil
+
+    built = Path(ffibuilder.compile(tmpdir=str(ROOT / "build" / "cffi")))
+    for stale in (ROOT / "ocu").glob("_firmware*.so"):
+        stale.unlink()
+    shutil.copy2(built, ROOT / "ocu" / built.name)
