@@ -38,14 +38,16 @@ def cdef_from_header(text: str) -> str:
     return "\n".join(lines)
 
 
-def make_ffibuilder() -> FFI:
+def make_ffibuilder(absolute_paths: bool = False) -> FFI:
+    """setuptools wants sources relative to the project; cffi's own compile()
+    runs in its tmpdir and needs them absolute."""
     ffi = FFI()
     for name in HEADERS:
         ffi.cdef(cdef_from_header((FIRMWARE / name).read_text()))
     ffi.set_source(
         "ocu._firmware",
         "\n".join(f'#include "{h}"' for h in HEADERS),
-        sources=[str((FIRMWARE / s).relative_to(ROOT)) for s in SOURCES],
+        sources=[str(FIRMWARE / s if absolute_paths else (FIRMWARE / s).relative_to(ROOT)) for s in SOURCES],
         include_dirs=[str(FIRMWARE)],
         # The firmware's language level and warnings; -Werror stays with the
         # ARM build (cffi's generated glue is not ours to keep warning-free).
@@ -62,7 +64,7 @@ if __name__ == "__main__":
     # objects stay in build/ so none lands beside the firmware sources.
     import shutil
 
-    built = Path(ffibuilder.compile(tmpdir=str(ROOT / "build" / "cffi")))
+    built = Path(make_ffibuilder(absolute_paths=True).compile(tmpdir=str(ROOT / "build" / "cffi")))
     for stale in (ROOT / "ocu").glob("_firmware*.so"):
         stale.unlink()
     shutil.copy2(built, ROOT / "ocu" / built.name)
