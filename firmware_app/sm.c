@@ -1,9 +1,423 @@
-/* placeholder, being written */
+/* nanonav onboard state machine: see sm.h for the states, the failsafes and
+ * the division of work with app_main.c. sm_step() is the firmware's pattern:
+ * first handle transitions, then handle actions, with a default that falls
+ * back to the safe action (hold position). */
 #include "sm.h"
-void sm_config_default(sm_config_t *cfg) { (void)cfg; }
-int sm_config_check(const sm_config_t *cfg) { (void)cfg; return -1; }
-void sm_init(sm_t *sm, const sm_config_t *cfg, const planner_config_t *pcfg) { (void)sm; (void)cfg; (void)pcfg; }
-int sm_handle_packet(sm_t *sm, uint32_t now_ms, const uint8_t *buf, size_t len) { (void)sm; (void)now_ms; (void)buf; (void)len; return -1; }
-void sm_step(sm_t *sm, uint32_t now_ms, const sm_pose_t *pose, sm_output_t *out) { (void)sm; (void)now_ms; (void)pose; (void)out; }
-void sm_state_message(const sm_t *sm, uint32_t now_ms, nav_state_t *msg) { (void)sm; (void)now_ms; (void)msg; }
-void sm_plan_message(const sm_t *sm, uint32_t now_ms, const sm_output_t *out, nav_plan_t *msg) { (void)sm; (void)now_ms; (void)out; (void)msg; }
+
+#include <math.h>
+
+/* Takeoff heights the OCU may ask for, m: above the floor effect, below the
+ * ceiling of an office room. */
+#define SM_MIN_HEIGHT 0.1f
+#define SM_MAX_HEIGHT 2.0f
+
+/* Milliseconds since `since` on a wrapping clock. */
+static uint32_t elapsed_ms(uint32_t now, uint32_t since) { return now - since; }
+
+static float seconds(uint32_t ms) { return (float)ms * 0.001f; }
+
+static bool pose_finite(const sm_pose_t *p) {
+  return isfinite(p->x) && isfinite(p->y) && isfinite(p->z) &&
+         isfinite(p->yaw_deg);
+}
+
+static void emit(sm_t *sm, sm_event_t event) {
+  sm->last_event = (uint8_t)event;
+  sm->event_count++;
+  sm->state_dirty = true;
+}
+
+void sm_config_default(sm_config_t *cfg) {
+  cfg->takeoff_height = 0.3f;
+  cfg->climb_rate = 0.4f;
+  cfg->land_rate = 0.3f;
+  cfg->height_tolerance = 0.05f;
+  cfg->landed_height = 0.05f;
+  cfg->perception_timeout_ms = 500;
+  cfg->link_timeout_ms = 3000;
+  cfg->land_settle_ms = 2000;
+  cfg->state_period_ms = 250;
+}
+
+int sm_config_check(const sm_config_t *cfg) {
+  if (!(isfinite(cfg->takeoff_height) && isfinite(cfg->climb_rate) &&
+        isfinite(cfg->land_rate) && isfinite(cfg->height_tolerance) &&
+        isfinite(cfg->landed_height))) {
+    return SM_ERR_INVALID;
+  }
+  bool ok = cfg->takeoff_height >= SM_MIN_HEIGHT &&
+            cfg->takeoff_height <= SM_MAX_HEIGHT && cfg->climb_rate > 0.0f &&
+            cfg->climb_rate <= 2.0f && cfg->land_rate > 0.0f &&
+            cfg->land_rate <= 2.0f && cfg->height_tolerance > 0.0f &&
+            cfg->height_tolerance < SM_MIN_HEIGHT && cfg->landed_height > 0.0f &&
+            cfg->landed_height < SM_MIN_HEIGHT &&
+            cfg->perception_timeout_ms > 0 && cfg->link_timeout_ms > 0 &&
+            cfg->state_period_ms > 0;
+  return ok ? SM_OK : SM_ERR_INVALID;
+}
+
+void sm_init(sm_t *sm, const sm_config_t *cfg, const planner_config_t *pcfg) {
+  *sm = (sm_t){0};
+  if (cfg != 0 && sm_config_check(cfg) == SM_OK) {
+    sm->cfg = *cfg;
+  } else {
+    sm_config_default(&sm->cfg);
+  }
+  planner_init(&sm->planner, pcfg);
+  sm->state = SM_STATE_GROUND;
+  sm->target_height = sm->cfg.takeoff_height;
+  sm->last_cmd_result = SM_RESULT_NONE;
+  sm->state_dirty = true; /* announce the boot state */
+}
+
+/* ---- transitions started by the OCU or by a failsafe ---- */
+
+static void begin_landing(sm_t *sm, uint32_t now_ms) {
+  sm->state = SM_STATE_STOPPING;
+  sm->climbing = false;
+  sm->perception_hold = false;
+  sm->phase_start_ms = now_ms;
+  sm->ramp_z = sm->last_pose.z > 0.0f ? sm->last_pose.z : 0.0f;
+  sm->hold = sm->last_pose;
+  sm->state_dirty = true;
+}
+
+static void emergency_stop(sm_t *sm) {
+  sm->state = SM_STATE_GROUND;
+  sm->climbing = false;
+  sm->airborne = false;
+  sm->perception_hold = false;
+  sm->emergency = true;
+  emit(sm, SM_EVENT_EMERGENCY_STOP);
+}
+
+static sm_result_t apply_command(sm_t *sm, uint32_t now_ms,
+                                 const nav_command_t *cmd) {
+  switch (cmd->command) {
+  case NAV_CMD_TAKEOFF: {
+    if (sm->state != SM_STATE_GROUND || sm->climbing) {
+      return SM_RESULT_REFUSED_STATE;
+    }
+    float height = cmd->arg == 0.0f ? sm->cfg.takeoff_height : cmd->arg;
+    if (!(height >= SM_MIN_HEIGHT && height <= SM_MAX_HEIGHT)) {
+      return SM_RESULT_REFUSED_ARG;
+    }
+    sm->target_height = height;
+    sm->climbing = true;
+    sm->airborne = true;
+    sm->emergency = false;
+    sm->has_flown = true;
+    sm->phase_start_ms = now_ms;
+    sm->ramp_z = sm->last_pose.z > 0.0f ? sm->last_pose.z : 0.0f;
+    sm->hold = sm->last_pose;
+    return SM_RESULT_ACCEPTED;
+  }
+  case NAV_CMD_START:
+    if (sm->state != SM_STATE_HOVERING) {
+      return SM_RESULT_REFUSED_STATE;
+    }
+    if (!sm->plan_loaded || sm->planner.done) {
+      return SM_RESULT_REFUSED_NO_PLAN;
+    }
+    sm->state = SM_STATE_READY;
+    sm->perception_hold = false;
+    sm->last_detection_ms = now_ms; /* perception gets its full timeout */
+    return SM_RESULT_ACCEPTED;
+  case NAV_CMD_STOP:
+    if (!(sm->climbing || sm->state == SM_STATE_HOVERING ||
+          sm->state == SM_STATE_READY)) {
+      return SM_RESULT_REFUSED_STATE;
+    }
+    begin_landing(sm, now_ms);
+    return SM_RESULT_ACCEPTED;
+  default:
+    /* The decoder rejects unknown commands; refuse rather than guess. */
+    return SM_RESULT_REFUSED_STATE;
+  }
+}
+
+static void handle_command(sm_t *sm, uint32_t now_ms, const nav_command_t *cmd) {
+  if (cmd->command == NAV_CMD_EMERGENCY) {
+    /* Always obeyed, repeats included: cutting the motors twice is harmless. */
+    emergency_stop(sm);
+    sm->last_cmd_seq = cmd->seq;
+    sm->have_cmd = true;
+    sm->last_cmd_result = SM_RESULT_ACCEPTED;
+    return;
+  }
+  if (sm->have_cmd && cmd->seq == sm->last_cmd_seq) {
+    /* A resend of a command already handled: answer again, change nothing. */
+    sm->state_dirty = true;
+    return;
+  }
+  sm_result_t result = apply_command(sm, now_ms, cmd);
+  sm->last_cmd_seq = cmd->seq;
+  sm->have_cmd = true;
+  sm->last_cmd_result = (uint8_t)result;
+  emit(sm, result == SM_RESULT_ACCEPTED ? SM_EVENT_COMMAND_ACCEPTED
+                                        : SM_EVENT_COMMAND_REFUSED);
+}
+
+static void handle_detection(sm_t *sm, uint32_t now_ms,
+                             const nav_detection_t *det) {
+  int rc;
+  if (det->obstacle_class == NAV_CLASS_NONE) {
+    planner_observe_none(&sm->planner);
+    rc = PLANNER_OK;
+  } else {
+    rc = planner_observe_box(&sm->planner, det->xm, det->ym, det->xM, det->yM,
+                             (float)det->img_w);
+  }
+  if (rc != PLANNER_OK) {
+    return; /* cannot happen after the decoder's checks; never fly on it */
+  }
+  sm->last_detection_ms = now_ms;
+  sm->last_frame_seq = det->frame_seq;
+  if (sm->perception_hold) {
+    sm->perception_hold = false;
+    emit(sm, SM_EVENT_PERCEPTION_RESUMED);
+  }
+}
+
+static void handle_waypoints(sm_t *sm, const nav_waypoints_t *wp) {
+  if (sm->plan_loaded && wp->plan_id == sm->plan_id &&
+      wp->total == sm->planner.waypoint_count) {
+    sm->state_dirty = true; /* a resent chunk of the loaded plan */
+    return;
+  }
+  if (sm->state == SM_STATE_READY || wp->total > PLANNER_MAX_WAYPOINTS) {
+    /* Never swap the plan under a flying planner: the OCU stops first. */
+    emit(sm, SM_EVENT_PLAN_REFUSED);
+    return;
+  }
+  if (sm->plan_rx_total == 0 || wp->plan_id != sm->plan_rx_id ||
+      wp->total != sm->plan_rx_total) {
+    sm->plan_rx_id = wp->plan_id;
+    sm->plan_rx_total = wp->total;
+    sm->plan_rx_mask = 0;
+  }
+  for (int i = 0; i < wp->count; i++) {
+    int index = wp->first + i;
+    sm->plan_rx_xy[2 * index] = wp->xy[2 * i];
+    sm->plan_rx_xy[2 * index + 1] = wp->xy[2 * i + 1];
+    sm->plan_rx_mask = (uint16_t)(sm->plan_rx_mask | (1u << index));
+  }
+  uint16_t full = (uint16_t)((1u << sm->plan_rx_total) - 1u);
+  if (sm->plan_rx_mask != full) {
+    return;
+  }
+  if (planner_set_waypoints(&sm->planner, sm->plan_rx_xy, sm->plan_rx_total) !=
+      PLANNER_OK) {
+    emit(sm, SM_EVENT_PLAN_REFUSED);
+  } else {
+    sm->plan_id = sm->plan_rx_id;
+    sm->plan_loaded = true;
+    emit(sm, SM_EVENT_PLAN_LOADED);
+  }
+  sm->plan_rx_total = 0;
+  sm->plan_rx_mask = 0;
+}
+
+int sm_handle_packet(sm_t *sm, uint32_t now_ms, const uint8_t *buf,
+                     size_t len) {
+  int rc = nav_peek_type(buf, len);
+  if (rc >= 0) {
+    switch (rc) {
+    case NAV_MSG_COMMAND: {
+      nav_command_t cmd;
+      rc = nav_decode_command(buf, len, &cmd);
+      if (rc >= 0) {
+        handle_command(sm, now_ms, &cmd);
+      }
+      break;
+    }
+    case NAV_MSG_DETECTION: {
+      nav_detection_t det;
+      rc = nav_decode_detection(buf, len, &det);
+      if (rc >= 0) {
+        handle_detection(sm, now_ms, &det);
+      }
+      break;
+    }
+    case NAV_MSG_WAYPOINTS: {
+      nav_waypoints_t wp;
+      rc = nav_decode_waypoints(buf, len, &wp);
+      if (rc >= 0) {
+        handle_waypoints(sm, &wp);
+      }
+      break;
+    }
+    default:
+      rc = NAV_ERR_TYPE; /* downlink types, or unknown */
+      break;
+    }
+  }
+  if (rc < 0) {
+    sm->rx_errors++;
+    return rc;
+  }
+  sm->last_uplink_ms = now_ms;
+  return NAV_OK;
+}
+
+/* ---- the control tick ---- */
+
+static void set_position(sm_output_t *out, sm_setpoint_kind_t kind,
+                         const sm_pose_t *at, float z) {
+  out->setpoint = kind;
+  out->x = at->x;
+  out->y = at->y;
+  out->z = z;
+  out->yaw_deg = at->yaw_deg;
+}
+
+void sm_step(sm_t *sm, uint32_t now_ms, const sm_pose_t *pose,
+             sm_output_t *out) {
+  const bool pose_ok = pose != 0 && pose_finite(pose);
+  if (pose_ok) {
+    sm->last_pose = *pose;
+  }
+  if (!sm->clock_started) {
+    sm->clock_started = true;
+    sm->last_uplink_ms = now_ms;
+    sm->last_detection_ms = now_ms;
+    sm->last_state_ms = now_ms;
+  }
+  const sm_pose_t *now_pose = &sm->last_pose;
+  *out = (sm_output_t){0};
+  out->plan.safety = sm->planner.safety;
+  out->plan.v_rep = sm->planner.v_rep;
+  out->plan.risk = sm->planner.risk;
+  out->plan.waypoint_index = sm->planner.waypoint_index;
+  out->plan.done = sm->planner.done;
+
+  /* Handle transitions. */
+  if (sm->airborne && sm->state != SM_STATE_STOPPING &&
+      elapsed_ms(now_ms, sm->last_uplink_ms) > sm->cfg.link_timeout_ms) {
+    begin_landing(sm, now_ms);
+    emit(sm, SM_EVENT_LINK_LOST);
+  }
+  if (sm->climbing &&
+      now_pose->z >= sm->target_height - sm->cfg.height_tolerance) {
+    sm->climbing = false;
+    sm->state = SM_STATE_HOVERING;
+    sm->hold.x = now_pose->x;
+    sm->hold.y = now_pose->y;
+    sm->hold.yaw_deg = now_pose->yaw_deg;
+    emit(sm, SM_EVENT_HOVERING);
+  }
+  if (sm->state == SM_STATE_STOPPING) {
+    uint32_t ramp_ms = (uint32_t)(sm->ramp_z / sm->cfg.land_rate * 1000.0f);
+    if (now_pose->z <= sm->cfg.landed_height ||
+        elapsed_ms(now_ms, sm->phase_start_ms) > ramp_ms + sm->cfg.land_settle_ms) {
+      sm->state = SM_STATE_GROUND;
+      sm->airborne = false;
+      emit(sm, SM_EVENT_LANDED);
+    }
+  }
+  if (sm->state == SM_STATE_READY && !sm->perception_hold &&
+      elapsed_ms(now_ms, sm->last_detection_ms) > sm->cfg.perception_timeout_ms) {
+    sm->perception_hold = true;
+    sm->hold = *now_pose;
+    emit(sm, SM_EVENT_PERCEPTION_LOST);
+  }
+  bool drive = sm->state == SM_STATE_READY && !sm->perception_hold &&
+               !sm->planner.done && pose_ok;
+  if (drive) {
+    planner_step(&sm->planner, pose->x, pose->y, pose->yaw_deg, &out->plan);
+    if (out->plan.event == PLANNER_EVENT_WAYPOINT_REACHED) {
+      emit(sm, SM_EVENT_WAYPOINT_REACHED);
+    } else if (out->plan.event == PLANNER_EVENT_FINAL_REACHED) {
+      /* Hold on the target itself, not where the estimate crossed the radius. */
+      int last = sm->planner.waypoint_count - 1;
+      sm->hold.x = sm->planner.waypoints[2 * last];
+      sm->hold.y = sm->planner.waypoints[2 * last + 1];
+      sm->hold.yaw_deg = now_pose->yaw_deg;
+      emit(sm, SM_EVENT_FINAL_REACHED);
+    }
+  } else if (sm->state == SM_STATE_READY && !pose_ok && !sm->perception_hold &&
+             !sm->planner.done) {
+    sm->hold = *now_pose; /* no estimate this tick: stay where we last were */
+  }
+
+  /* Handle actions. */
+  switch (sm->state) {
+  case SM_STATE_GROUND:
+    if (sm->climbing) {
+      float z = sm->ramp_z +
+                sm->cfg.climb_rate * seconds(elapsed_ms(now_ms, sm->phase_start_ms));
+      set_position(out, SM_SETPOINT_CLIMB, &sm->hold,
+                   z < sm->target_height ? z : sm->target_height);
+    } else {
+      /* Before the first flight the app leaves the commander alone; after a
+       * landing or an emergency it keeps the motors off. */
+      out->setpoint = (sm->emergency || sm->has_flown) ? SM_SETPOINT_MOTORS_OFF
+                                                       : SM_SETPOINT_NONE;
+    }
+    break;
+  case SM_STATE_HOVERING:
+    set_position(out, SM_SETPOINT_HOLD, &sm->hold, sm->target_height);
+    break;
+  case SM_STATE_READY:
+    if (drive) {
+      out->setpoint = SM_SETPOINT_VELOCITY;
+      out->vx = out->plan.v_forward;
+      out->vy = 0.0f;
+      out->yaw_rate = out->plan.yaw_rate;
+      out->z = sm->target_height;
+      out->x = now_pose->x;
+      out->y = now_pose->y;
+      out->yaw_deg = now_pose->yaw_deg;
+    } else {
+      set_position(out, SM_SETPOINT_HOLD, &sm->hold, sm->target_height);
+    }
+    break;
+  case SM_STATE_STOPPING: {
+    float z = sm->ramp_z -
+              sm->cfg.land_rate * seconds(elapsed_ms(now_ms, sm->phase_start_ms));
+    set_position(out, SM_SETPOINT_LAND, &sm->hold, z > 0.0f ? z : 0.0f);
+    break;
+  }
+  default:
+    set_position(out, SM_SETPOINT_HOLD, now_pose, now_pose->z);
+    break;
+  }
+
+  if (elapsed_ms(now_ms, sm->last_state_ms) >= sm->cfg.state_period_ms) {
+    sm->state_dirty = true; /* heartbeat: a lost STATE is repaired */
+  }
+  if (sm->state_dirty) {
+    out->send_state = true;
+    sm->state_dirty = false;
+    sm->last_state_ms = now_ms;
+  }
+}
+
+void sm_state_message(const sm_t *sm, uint32_t now_ms, nav_state_t *msg) {
+  *msg = (nav_state_t){0};
+  msg->state = (uint8_t)sm->state;
+  msg->event = sm->last_event;
+  msg->event_count = sm->event_count;
+  msg->waypoint_index = (uint8_t)sm->planner.waypoint_index;
+  msg->waypoint_count = (uint8_t)sm->planner.waypoint_count;
+  msg->plan_id = sm->plan_id;
+  msg->last_cmd_seq = sm->last_cmd_seq;
+  msg->last_cmd_result = sm->last_cmd_result;
+  msg->flags = (uint8_t)((sm->airborne ? SM_FLAG_AIRBORNE : 0) |
+                         (sm->perception_hold ? SM_FLAG_PERCEPTION_HOLD : 0) |
+                         (sm->planner.done ? SM_FLAG_PLAN_DONE : 0) |
+                         (sm->emergency ? SM_FLAG_EMERGENCY : 0));
+  msg->rx_errors = sm->rx_errors;
+  msg->time_ms = now_ms;
+}
+
+void sm_plan_message(const sm_t *sm, uint32_t now_ms, const sm_output_t *out,
+                     nav_plan_t *msg) {
+  msg->time_ms = now_ms;
+  msg->frame_seq = sm->last_frame_seq;
+  msg->v_forward = out->plan.v_forward;
+  msg->yaw_rate = out->plan.yaw_rate;
+  msg->safety = out->plan.safety;
+  msg->v_rep = out->plan.v_rep;
+  msg->risk = out->plan.risk;
+}

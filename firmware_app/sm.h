@@ -72,6 +72,10 @@ typedef enum {
   SM_RESULT_REFUSED_ARG = 4     /* takeoff height out of range */
 } sm_result_t;
 
+/* Status codes of sm_config_check. */
+#define SM_OK 0
+#define SM_ERR_INVALID -1
+
 /* STATE.flags bits */
 #define SM_FLAG_AIRBORNE 1        /* motors running, off the ground */
 #define SM_FLAG_PERCEPTION_HOLD 2 /* holding: no detection for too long */
@@ -86,7 +90,9 @@ typedef struct {
   float landed_height;        /* an estimate below this is on the ground, m */
   uint32_t perception_timeout_ms; /* ready, no DETECTION: hold (500) */
   uint32_t link_timeout_ms;       /* airborne, no uplink: land (3000) */
-  uint32_t land_timeout_ms;   /* landing longer than this: motors off */
+  uint32_t land_settle_ms;    /* after the landing ramp reached the floor, the
+                                 longest wait for the estimate to agree before
+                                 the motors stop anyway */
   uint32_t state_period_ms;   /* STATE heartbeat even without a change */
 } sm_config_t;
 
@@ -128,17 +134,19 @@ typedef struct {
   float target_height;         /* height of this flight, m */
   float ramp_z;                /* start height of the current ramp, m */
   sm_pose_t hold;              /* where HOLD, CLIMB and LAND keep x, y, yaw */
+  sm_pose_t last_pose;         /* the last finite estimate */
   /* Plan upload in progress (chunks of plan_rx_id). */
   uint8_t plan_id;             /* id of the loaded plan */
   uint8_t plan_rx_id;
   uint8_t plan_rx_total;
   uint16_t plan_rx_mask;       /* bit i: waypoint i received */
+  bool plan_loaded;            /* plan_id names the planner's plan */
   float plan_rx_xy[2 * PLANNER_MAX_WAYPOINTS];
 } sm_t;
 
 void sm_config_default(sm_config_t *cfg);
 
-/* SM_OK (0) or -1 if a field is non-finite or out of range. */
+/* SM_OK, or SM_ERR_INVALID if a field is non-finite or out of range. */
 int sm_config_check(const sm_config_t *cfg);
 
 /* Ground, no plan. An invalid sm configuration is replaced by the defaults;

@@ -1,0 +1,336 @@
+"""The drone's C (planner and state machine) as Python objects.
+
+`ocu._firmware` is the cffi build of `firmware_app/*.c`: the very code that
+flies. This module only marshals values between dataclasses and the C structs;
+all behaviour, defaults included, comes from the C.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import enum
+from dataclasses import dataclass
+from typing import Any, TypeVar
+
+from ocu._firmware import ffi, lib
+
+T = TypeVar("T")
+
+
+def struct_to_dataclass(cls: type[T], cdata: Any) -> T:
+    """Reads the fields of `cls` (named as in C) from a C struct."""
+    return cls(**{f.name: getattr(cdata, f.name) for f in dataclasses.fields(cls)})
+
+
+def dataclass_to_struct(ctype: str, obj: Any) -> Any:
+    """A new C struct `ctype` filled from a dataclass with the C field names."""
+    cdata = ffi.new(ctype + " *")
+    for f in dataclasses.fields(obj):
+        setattr(cdata, f.name, getattr(obj, f.name))
+    return cdata
+
+
+class State(enum.IntEnum):
+    """The states the OCU and the drone share (the wire numbers)."""
+
+    GROUND = lib.SM_STATE_GROUND
+    HOVERING = lib.SM_STATE_HOVERING
+    READY = lib.SM_STATE_READY
+    STOPPING = lib.SM_STATE_STOPPING
+
+
+class Setpoint(enum.IntEnum):
+    """What the firmware commands on a tick."""
+
+    NONE = lib.SM_SETPOINT_NONE
+    CLIMB = lib.SM_SETPOINT_CLIMB
+    HOLD = lib.SM_SETPOINT_HOLD
+    VELOCITY = lib.SM_SETPOINT_VELOCITY
+    LAND = lib.SM_SETPOINT_LAND
+    MOTORS_OFF = lib.SM_SETPOINT_MOTORS_OFF
+
+
+class Event(enum.IntEnum):
+    """Events the drone reports in STATE."""
+
+    NONE = lib.SM_EVENT_NONE
+    COMMAND_ACCEPTED = lib.SM_EVENT_COMMAND_ACCEPTED
+    COMMAND_REFUSED = lib.SM_EVENT_COMMAND_REFUSED
+    HOVERING = lib.SM_EVENT_HOVERING
+    WAYPOINT_REACHED = lib.SM_EVENT_WAYPOINT_REACHED
+    FINAL_REACHED = lib.SM_EVENT_FINAL_REACHED
+    LANDED = lib.SM_EVENT_LANDED
+    PERCEPTION_LOST = lib.SM_EVENT_PERCEPTION_LOST
+    PERCEPTION_RESUMED = lib.SM_EVENT_PERCEPTION_RESUMED
+    LINK_LOST = lib.SM_EVENT_LINK_LOST
+    EMERGENCY_STOP = lib.SM_EVENT_EMERGENCY_STOP
+    PLAN_LOADED = lib.SM_EVENT_PLAN_LOADED
+    PLAN_REFUSED = lib.SM_EVENT_PLAN_REFUSED
+
+
+class CommandResult(enum.IntEnum):
+    """How the drone answered the last command (STATE.last_cmd_result)."""
+
+    NONE = lib.SM_RESULT_NONE
+    ACCEPTED = lib.SM_RESULT_ACCEPTED
+    REFUSED_STATE = lib.SM_RESULT_REFUSED_STATE
+    REFUSED_NO_PLAN = lib.SM_RESULT_REFUSED_NO_PLAN
+    REFUSED_ARG = lib.SM_RESULT_REFUSED_ARG
+
+
+class StateFlag(enum.IntFlag):
+    """STATE.flags bits."""
+
+    AIRBORNE = lib.SM_FLAG_AIRBORNE
+    PERCEPTION_HOLD = lib.SM_FLAG_PERCEPTION_HOLD
+    PLAN_DONE = lib.SM_FLAG_PLAN_DONE
+    EMERGENCY = lib.SM_FLAG_EMERGENCY
+
+
+@dataclass(frozen=True)
+class PlannerConfig:
+    """The planner's parameters; `default()` reads the C defaults (the paper's)."""
+
+    k_vel: float
+    alpha: float
+    beta: float
+    v_max: float  # m/s
+    yaw_rate_max: float  # deg/s
+    dt: float  # s
+    margin_px: float
+    risk_min: float
+    risk_max: float
+    target_radius: float  # m
+
+    @classmethod
+    def default(cls) -> PlannerConfig:
+        cfg = ffi.new("planner_config_t *")
+        lib.planner_config_default(cfg)
+        return struct_to_dataclass(cls, cfg)
+
+    def replace(self, **changes: float) -> PlannerConfig:
+        return dataclasses.replace(self, **changes)
+
+    def to_c(self) -> Any:
+        cfg = dataclass_to_struct("planner_config_t", self)
+        if lib.planner_config_check(cfg) != lib.PLANNER_OK:
+            raise ValueError(f"invalid planner configuration: {self}")
+        return cfg
+
+
+@dataclass(frozen=True)
+class PlannerOutput:
+    """One control tick of the planner (units as in planner.h)."""
+
+    v_forward: float
+    yaw_rate: float
+    safety: float
+    v_rep: float
+    risk: float
+    psi_r: float
+    psi_rep: float
+    waypoint_index: int
+    event: int
+    done: int
+
+
+class Planner:
+    """The C reactive planner, one instance per drone."""
+
+    def __init__(self, config: PlannerConfig | None = None) -> None:
+        self._p = ffi.new("planner_t *")
+        lib.planner_init(self._p, (config or PlannerConfig.default()).to_c())
+
+    @property
+    def config(self) -> PlannerConfig:
+        return struct_to_dataclass(PlannerConfig, self._p.cfg)
+
+    def set_waypoints(self, points: list[tuple[float, float]]) -> None:
+        flat = [float(c) for point in points for c in point]
+        if lib.planner_set_waypoints(self._p, ffi.new("float[]", flat), len(points)) != 0:
+            raise ValueError(
+                f"invalid waypoints (1 to {lib.PLANNER_MAX_WAYPOINTS} finite points): {points}"
+            )
+
+    def observe_none(self) -> None:
+        lib.planner_observe_none(self._p)
+
+    def observe_box(self, xm: float, ym: float, xM: float, yM: float, img_width: float) -> None:
+        if lib.planner_observe_box(self._p, xm, ym, xM, yM, img_width) != 0:
+            raise ValueError(f"invalid box ({xm}, {ym}, {xM}, {yM}) in width {img_width}")
+
+    def step(self, x: float, y: float, yaw_deg: float) -> PlannerOutput:
+        out = ffi.new("planner_output_t *")
+        if lib.planner_step(self._p, x, y, yaw_deg, out) != 0:
+            raise ValueError(f"invalid pose ({x}, {y}, {yaw_deg})")
+        return struct_to_dataclass(PlannerOutput, out)
+
+    @property
+    def safety(self) -> float:
+        return float(self._p.safety)
+
+    @property
+    def v_rep(self) -> float:
+        return float(self._p.v_rep)
+
+    @property
+    def waypoint_index(self) -> int:
+        return int(self._p.waypoint_index)
+
+    @property
+    def done(self) -> bool:
+        return bool(self._p.done)
+
+
+@dataclass(frozen=True)
+class SmConfig:
+    """The state machine's parameters; `default()` reads the C defaults."""
+
+    takeoff_height: float  # m
+    climb_rate: float  # m/s
+    land_rate: float  # m/s
+    height_tolerance: float  # m
+    landed_height: float  # m
+    perception_timeout_ms: int
+    link_timeout_ms: int
+    land_settle_ms: int
+    state_period_ms: int
+
+    @classmethod
+    def default(cls) -> SmConfig:
+        cfg = ffi.new("sm_config_t *")
+        lib.sm_config_default(cfg)
+        return struct_to_dataclass(cls, cfg)
+
+    def replace(self, **changes: float) -> SmConfig:
+        return dataclasses.replace(self, **changes)
+
+    def to_c(self) -> Any:
+        cfg = dataclass_to_struct("sm_config_t", self)
+        if lib.sm_config_check(cfg) != lib.SM_OK:
+            raise ValueError(f"invalid state-machine configuration: {self}")
+        return cfg
+
+
+@dataclass(frozen=True)
+class Pose:
+    """An onboard estimate: metres and degrees."""
+
+    x: float
+    y: float
+    z: float
+    yaw_deg: float
+
+
+@dataclass(frozen=True)
+class SmOutput:
+    """What the firmware applies on one tick (see sm.h)."""
+
+    setpoint: Setpoint
+    x: float
+    y: float
+    z: float
+    yaw_deg: float
+    vx: float
+    vy: float
+    yaw_rate: float
+    plan: PlannerOutput
+    send_state: bool
+
+
+class StateMachine:
+    """The drone's onboard logic: state machine, planner and uplink decoding."""
+
+    def __init__(
+        self, config: SmConfig | None = None, planner: PlannerConfig | None = None
+    ) -> None:
+        self._sm = ffi.new("sm_t *")
+        lib.sm_init(
+            self._sm,
+            (config or SmConfig.default()).to_c(),
+            (planner or PlannerConfig.default()).to_c(),
+        )
+        self._out = ffi.new("sm_output_t *")
+        self._pose = ffi.new("sm_pose_t *")
+
+    def handle_packet(self, now_ms: int, data: bytes) -> int:
+        """Feeds one uplink packet; returns 0 or the NAV_ERR_* code of a bad one.
+
+        A bad packet is the peer's fault, not ours: it is counted (STATE's
+        rx_errors) and changes nothing, so it is returned, not raised.
+        """
+        return int(lib.sm_handle_packet(self._sm, now_ms & 0xFFFFFFFF, data, len(data)))
+
+    def step(self, now_ms: int, pose: Pose) -> SmOutput:
+        p = self._pose
+        p.x, p.y, p.z, p.yaw_deg = pose.x, pose.y, pose.z, pose.yaw_deg
+        lib.sm_step(self._sm, now_ms & 0xFFFFFFFF, p, self._out)
+        o = self._out
+        return SmOutput(
+            setpoint=Setpoint(o.setpoint),
+            x=o.x,
+            y=o.y,
+            z=o.z,
+            yaw_deg=o.yaw_deg,
+            vx=o.vx,
+            vy=o.vy,
+            yaw_rate=o.yaw_rate,
+            plan=struct_to_dataclass(PlannerOutput, o.plan),
+            send_state=bool(o.send_state),
+        )
+
+    def state_packet(self, now_ms: int) -> bytes:
+        """The encoded STATE message describing the machine now."""
+        msg = ffi.new("nav_state_t *")
+        lib.sm_state_message(self._sm, now_ms & 0xFFFFFFFF, msg)
+        return _encode("state", msg, lib.NAV_LEN_STATE)
+
+    def plan_packet(self, now_ms: int) -> bytes:
+        """The encoded PLAN message for the last step's output."""
+        msg = ffi.new("nav_plan_t *")
+        lib.sm_plan_message(self._sm, now_ms & 0xFFFFFFFF, self._out, msg)
+        return _encode("plan", msg, lib.NAV_LEN_PLAN)
+
+    @property
+    def state(self) -> State:
+        return State(self._sm.state)
+
+    @property
+    def climbing(self) -> bool:
+        return bool(self._sm.climbing)
+
+    @property
+    def rx_errors(self) -> int:
+        return int(self._sm.rx_errors)
+
+    @property
+    def last_event(self) -> Event:
+        return Event(self._sm.last_event)
+
+    @property
+    def event_count(self) -> int:
+        return int(self._sm.event_count)
+
+    @property
+    def last_command(self) -> tuple[int, CommandResult]:
+        return int(self._sm.last_cmd_seq), CommandResult(self._sm.last_cmd_result)
+
+    @property
+    def planner_done(self) -> bool:
+        return bool(self._sm.planner.done)
+
+    @property
+    def waypoint_index(self) -> int:
+        return int(self._sm.planner.waypoint_index)
+
+    def snapshot(self) -> bytes:
+        """The whole C state as bytes: equal snapshots mean nothing changed."""
+        return bytes(ffi.buffer(self._sm))
+
+
+def _encode(name: str, msg: Any, size: int) -> bytes:
+    buf = ffi.new("uint8_t[]", lib.NAV_MTU)
+    n = getattr(lib, f"nav_encode_{name}")(msg, buf, lib.NAV_MTU)
+    if n != size:
+        raise RuntimeError(f"nav_encode_{name} failed with {n}")
+    return bytes(ffi.buffer(buf, n))
