@@ -47,7 +47,10 @@ def make_ffibuilder(absolute_paths: bool = False) -> FFI:
     ffi.set_source(
         "ocu._firmware",
         "\n".join(f'#include "{h}"' for h in HEADERS),
-        sources=[str(FIRMWARE / s if absolute_paths else (FIRMWARE / s).relative_to(ROOT)) for s in SOURCES],
+        sources=[
+            str(FIRMWARE / s if absolute_paths else (FIRMWARE / s).relative_to(ROOT))
+            for s in SOURCES
+        ],
         include_dirs=[str(FIRMWARE)],
         # The firmware's language level and warnings; -Werror stays with the
         # ARM build (cffi's generated glue is not ours to keep warning-free).

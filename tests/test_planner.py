@@ -40,7 +40,7 @@ def test_every_vector_matches(planner_vectors):
     for si, scenario in enumerate(planner_vectors["scenarios"]):
         planner = Planner(PlannerConfig(**scenario["config"]))
         wp = scenario["waypoints"]
-        planner.set_waypoints(list(zip(wp[0::2], wp[1::2])))
+        planner.set_waypoints(list(zip(wp[0::2], wp[1::2], strict=True)))
         for ci, call in enumerate(scenario["calls"]):
             if call["op"] == "none":
                 planner.observe_none()
