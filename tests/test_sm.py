@@ -1,0 +1,451 @@
+"""The drone's C state machine (through cffi): transitions, refusals,
+idempotent commands, plan upload and failsafe timings."""
+
+from __future__ import annotations
+
+import itertools
+import math
+
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from ocu._firmware import ffi, lib
+from ocu.firmware import (
+    CommandResult,
+    Event,
+    Pose,
+    Setpoint,
+    SmConfig,
+    SmOutput,
+    State,
+    StateFlag,
+    StateMachine,
+)
+from ocu.protocol import Command, CommandKind, Detection, ObstacleClass, waypoint_chunks
+from ocu.protocol import State as StateMsg
+
+pytestmark = pytest.mark.unit
+
+TICK_MS = 10
+
+
+class Drone:
+    """The state machine on an ideal airframe: the estimate follows position
+    setpoints at once and integrates velocity setpoints (enough to test logic)."""
+
+    def __init__(self, sm: StateMachine | None = None) -> None:
+        self.sm = sm or StateMachine()
+        self.now = 0
+        self.pose = Pose(0.0, 0.0, 0.0, 0.0)
+        self.seq = 0
+        self.freeze_z = False
+        self.last: SmOutput = self.sm.step(self.now, self.pose)
+
+    def send(self, data: bytes) -> int:
+        return self.sm.handle_packet(self.now, data)
+
+    def command(self, kind: CommandKind, arg: float = 0.0, seq: int | None = None) -> int:
+        if seq is None:
+            self.seq += 1
+            seq = self.seq
+        return self.send(Command(seq=seq, command=kind, arg=arg).serialize())
+
+    def detect_none(self, frame: int = 0) -> int:
+        return self.send(Detection.none(frame, self.now, 324, 244).serialize())
+
+    def upload(self, points: list[tuple[float, float]], plan_id: int = 1) -> None:
+        for chunk in waypoint_chunks(plan_id, points):
+            assert self.send(chunk.serialize()) == 0
+
+    def tick(self, n: int = 1, perceive: bool = False) -> SmOutput:
+        for _ in range(n):
+            self.now += TICK_MS
+            if perceive:
+                self.detect_none(self.now)
+            out = self.sm.step(self.now, self.pose)
+            self._fly(out)
+            self.last = out
+        return self.last
+
+    def _fly(self, out: SmOutput) -> None:
+        dt = TICK_MS / 1000
+        p = self.pose
+        if out.setpoint in (Setpoint.CLIMB, Setpoint.HOLD, Setpoint.LAND):
+            z = p.z if self.freeze_z else out.z
+            self.pose = Pose(out.x, out.y, z, out.yaw_deg)
+        elif out.setpoint == Setpoint.VELOCITY:
+            yaw = p.yaw_deg + out.yaw_rate * dt
+            rad = math.radians(p.yaw_deg)
+            self.pose = Pose(
+                p.x + out.vx * math.cos(rad) * dt,
+                p.y + out.vx * math.sin(rad) * dt,
+                out.z,
+                yaw,
+            )
+
+    def until(self, predicate, limit_ms: int = 20_000, perceive: bool = False) -> SmOutput:
+        start = self.now
+        while not predicate(self):
+            assert self.now - start < limit_ms, "condition never reached"
+            self.tick(perceive=perceive)
+        return self.last
+
+    def state_msg(self) -> StateMsg:
+        return StateMsg.parse(self.sm.state_packet(self.now))
+
+
+def hovering_drone() -> Drone:
+    d = Drone()
+    assert d.command(CommandKind.TAKEOFF) == 0
+    d.until(lambda d: d.sm.state == State.HOVERING)
+    d.tick(5)  # settle at the height
+    return d
+
+
+def ready_drone(points=((4.0, 0.0),)) -> Drone:
+    d = hovering_drone()
+    d.upload(list(points))
+    assert d.command(CommandKind.START) == 0
+    d.tick()
+    assert d.sm.state == State.READY
+    return d
+
+
+def test_boot_is_ground_and_leaves_the_commander_alone():
+    d = Drone()
+    assert d.sm.state == State.GROUND
+    assert d.last.setpoint == Setpoint.NONE
+    assert d.last.send_state  # the boot state is announced
+
+
+def test_state_fits_the_targets_ram_budget():
+    assert ffi.sizeof("sm_t") <= 512
+
+
+def test_takeoff_climbs_then_hovers_at_the_nominal_height():
+    d = Drone()
+    assert d.command(CommandKind.TAKEOFF) == 0
+    assert d.sm.last_command[1] == CommandResult.ACCEPTED
+    out = d.tick()
+    assert d.sm.state == State.GROUND and d.sm.climbing
+    assert out.setpoint == Setpoint.CLIMB
+    assert 0.0 < out.z < 0.3  # a ramp, not a jump
+    d.until(lambda d: d.sm.state == State.HOVERING)
+    assert d.sm.last_event == Event.HOVERING
+    out = d.tick()
+    assert out.setpoint == Setpoint.HOLD
+    assert out.z == pytest.approx(SmConfig.default().takeoff_height)
+    assert StateFlag.AIRBORNE in StateFlag(d.state_msg().flags)
+
+
+def test_takeoff_height_argument_and_its_range():
+    d = Drone()
+    assert d.command(CommandKind.TAKEOFF, arg=0.5) == 0
+    d.until(lambda d: d.sm.state == State.HOVERING)
+    assert d.tick().z == pytest.approx(0.5)
+
+
+# (state reached by, command) -> (result, state after)
+def _make(state: str) -> Drone:
+    if state == "ground":
+        return Drone()
+    if state == "climbing":
+        d = Drone()
+        d.command(CommandKind.TAKEOFF)
+        d.freeze_z = True  # stays below the height
+        d.tick(5)
+        assert d.sm.climbing
+        return d
+    if state == "hovering":
+        return hovering_drone()
+    if state == "ready":
+        return ready_drone()
+    d = hovering_drone()
+    d.command(CommandKind.STOP)
+    d.freeze_z = True
+    d.tick()
+    assert d.sm.state == State.STOPPING
+    return d
+
+
+TABLE = [
+    ("ground", CommandKind.TAKEOFF, CommandResult.ACCEPTED, State.GROUND),
+    ("ground", CommandKind.START, CommandResult.REFUSED_STATE, State.GROUND),
+    ("ground", CommandKind.STOP, CommandResult.REFUSED_STATE, State.GROUND),
+    ("climbing", CommandKind.TAKEOFF, CommandResult.REFUSED_STATE, State.GROUND),
+    ("climbing", CommandKind.START, CommandResult.REFUSED_STATE, State.GROUND),
+    ("climbing", CommandKind.STOP, CommandResult.ACCEPTED, State.STOPPING),
+    ("hovering", CommandKind.TAKEOFF, CommandResult.REFUSED_STATE, State.HOVERING),
+    ("hovering", CommandKind.START, CommandResult.REFUSED_NO_PLAN, State.HOVERING),
+    ("hovering", CommandKind.STOP, CommandResult.ACCEPTED, State.STOPPING),
+    ("ready", CommandKind.TAKEOFF, CommandResult.REFUSED_STATE, State.READY),
+    ("ready", CommandKind.START, CommandResult.REFUSED_STATE, State.READY),
+    ("ready", CommandKind.STOP, CommandResult.ACCEPTED, State.STOPPING),
+    ("stopping", CommandKind.TAKEOFF, CommandResult.REFUSED_STATE, State.STOPPING),
+    ("stopping", CommandKind.START, CommandResult.REFUSED_STATE, State.STOPPING),
+    ("stopping", CommandKind.STOP, CommandResult.REFUSED_STATE, State.STOPPING),
+]
+
+
+@pytest.mark.parametrize(("start", "kind", "result", "after"), TABLE)
+def test_transition_table(start, kind, result, after):
+    d = _make(start)
+    before_out = d.tick()
+    events = d.sm.event_count
+    assert d.command(kind) == 0  # a refusal is reported, not a packet error
+    assert d.sm.last_command == (d.seq, result)
+    assert d.sm.state == after
+    assert d.sm.event_count == events + 1
+    expected_event = (
+        Event.COMMAND_ACCEPTED if result == CommandResult.ACCEPTED else Event.COMMAND_REFUSED
+    )
+    assert d.sm.last_event == expected_event
+    out = d.tick()
+    assert out.send_state  # the answer goes out on the next tick
+    msg = d.state_msg()
+    assert (msg.last_cmd_seq, msg.last_cmd_result) == (d.seq, result)
+    if result != CommandResult.ACCEPTED:
+        assert out.setpoint == before_out.setpoint  # nothing changed
+
+
+@pytest.mark.parametrize("start", ["ground", "climbing", "hovering", "ready", "stopping"])
+def test_emergency_stops_the_motors_from_any_state(start):
+    d = _make(start)
+    assert d.command(CommandKind.EMERGENCY) == 0
+    out = d.tick()
+    assert d.sm.state == State.GROUND
+    assert out.setpoint == Setpoint.MOTORS_OFF
+    assert d.sm.last_event == Event.EMERGENCY_STOP
+    assert StateFlag.EMERGENCY in StateFlag(d.state_msg().flags)
+
+
+def test_a_resent_command_is_not_applied_twice():
+    d = hovering_drone()
+    d.upload([(4.0, 0.0)])
+    assert d.command(CommandKind.START, seq=77) == 0
+    events = d.sm.event_count
+    d.tick()
+    # The OCU resends until it sees the confirmation: same seq, no new effect.
+    assert d.command(CommandKind.START, seq=77) == 0
+    assert d.sm.event_count == events
+    assert d.sm.last_command == (77, CommandResult.ACCEPTED)  # not "refused: ready"
+    assert d.tick().send_state  # but it is answered again
+
+
+def test_start_after_a_plan_then_the_planner_drives():
+    d = ready_drone()
+    out = d.tick(perceive=True)
+    assert out.setpoint == Setpoint.VELOCITY
+    assert out.vx > 0 and out.z == pytest.approx(0.3)
+    assert out.plan.v_forward == out.vx
+
+
+def test_waypoint_then_final_then_hold_on_the_target():
+    d = ready_drone(points=((1.0, 0.0), (2.0, 0.0)))
+    d.until(lambda d: d.sm.last_event == Event.WAYPOINT_REACHED, perceive=True)
+    assert d.sm.waypoint_index == 1
+    d.until(lambda d: d.sm.planner_done, perceive=True)
+    assert d.sm.last_event == Event.FINAL_REACHED
+    out = d.tick(perceive=True)
+    assert d.sm.state == State.READY
+    assert out.setpoint == Setpoint.HOLD
+    assert (out.x, out.y) == (pytest.approx(2.0), pytest.approx(0.0))
+    assert StateFlag.PLAN_DONE in StateFlag(d.state_msg().flags)
+    assert d.command(CommandKind.STOP) == 0
+    d.until(lambda d: d.sm.state == State.GROUND)
+    assert d.sm.last_event == Event.LANDED
+    assert d.tick().setpoint == Setpoint.MOTORS_OFF
+
+
+def test_no_detection_for_half_a_second_holds_position():
+    d = ready_drone()
+    t0 = d.now - TICK_MS  # start (one tick ago) reset the perception clock
+    d.until(lambda d: d.now - t0 >= 500)
+    assert d.last.setpoint == Setpoint.VELOCITY  # 500 ms is still within the limit
+    out = d.tick()
+    assert out.setpoint == Setpoint.HOLD
+    assert d.sm.last_event == Event.PERCEPTION_LOST
+    held = (out.x, out.y)
+    assert StateFlag.PERCEPTION_HOLD in StateFlag(d.state_msg().flags)
+    out = d.tick(10)
+    assert (out.x, out.y) == held
+    d.detect_none()
+    out = d.tick()
+    assert out.setpoint == Setpoint.VELOCITY
+    assert d.sm.last_event == Event.PERCEPTION_RESUMED
+
+
+def test_commands_do_not_count_as_perception():
+    d = ready_drone()
+    t0 = d.now
+    while d.now - t0 <= 500:
+        d.command(CommandKind.START)  # refused, but a valid uplink packet
+        d.tick()
+    assert d.last.setpoint == Setpoint.HOLD
+
+
+@pytest.mark.parametrize("start", ["climbing", "hovering", "ready"])
+def test_link_silent_for_three_seconds_lands(start):
+    d = _make(start)
+    d.freeze_z = False
+    t0 = d.sm._sm.last_uplink_ms  # the last valid uplink packet
+    d.until(lambda d: d.now - t0 >= 3000)
+    assert d.sm.state != State.STOPPING
+    d.tick()
+    assert d.sm.state == State.STOPPING
+    assert d.sm.last_event == Event.LINK_LOST
+    d.until(lambda d: d.sm.state == State.GROUND)
+    assert d.sm.last_event == Event.LANDED
+    assert d.tick().setpoint == Setpoint.MOTORS_OFF
+
+
+def test_landing_descends_on_a_ramp():
+    d = hovering_drone()
+    d.command(CommandKind.STOP)
+    zs = [d.tick().z for _ in range(30)]
+    assert all(b < a for a, b in itertools.pairwise(zs) if a > 0)
+    assert d.last.setpoint in (Setpoint.LAND, Setpoint.MOTORS_OFF)
+
+
+def test_landing_ends_even_if_the_estimate_never_reaches_the_floor():
+    d = hovering_drone()
+    d.freeze_z = True  # e.g. landed on a table
+    d.command(CommandKind.STOP)
+    cfg = SmConfig.default()
+    limit = 0.3 / cfg.land_rate * 1000 + cfg.land_settle_ms
+    t0 = d.now
+    d.until(lambda d: d.sm.state == State.GROUND, limit_ms=int(limit) + 100)
+    assert d.now - t0 > limit - 20
+    assert d.tick().setpoint == Setpoint.MOTORS_OFF
+
+
+def test_plan_upload_in_chunks_any_order():
+    d = Drone()
+    points = [(float(i), float(-i)) for i in range(7)]
+    chunks = waypoint_chunks(5, points)
+    assert len(chunks) == 3
+    for chunk in reversed(chunks):
+        assert d.send(chunk.serialize()) == 0
+    msg = d.state_msg()
+    assert (msg.plan_id, msg.waypoint_count, msg.waypoint_index) == (5, 7, 0)
+    assert d.sm.last_event == Event.PLAN_LOADED
+
+
+def test_chunks_of_a_new_plan_restart_the_assembly():
+    d = Drone()
+    old = waypoint_chunks(1, [(1.0, 1.0)] * 5)
+    new = waypoint_chunks(2, [(2.0, 2.0)] * 5)
+    d.send(old[0].serialize())
+    d.send(new[1].serialize())
+    d.send(old[1].serialize())  # completes no plan: chunks of two plans never mix
+    assert d.state_msg().waypoint_count == 0
+    for chunk in new:  # the OCU resends until STATE confirms
+        d.send(chunk.serialize())
+    assert (d.state_msg().plan_id, d.state_msg().waypoint_count) == (2, 5)
+    assert list(d.sm._sm.planner.waypoints)[:10] == [2.0] * 10
+
+
+def test_too_long_a_plan_is_refused():
+    d = Drone()
+    for chunk in waypoint_chunks(3, [(0.0, 0.0)] * (lib.PLANNER_MAX_WAYPOINTS + 1)):
+        d.send(chunk.serialize())
+    assert d.sm.last_event == Event.PLAN_REFUSED
+    assert d.state_msg().waypoint_count == 0
+
+
+def test_no_new_plan_while_the_planner_flies():
+    d = ready_drone()
+    for chunk in waypoint_chunks(9, [(1.0, 1.0)]):
+        d.send(chunk.serialize())
+    assert d.sm.last_event == Event.PLAN_REFUSED
+    assert d.state_msg().plan_id == 1
+
+
+def test_state_heartbeat_repairs_lost_packets():
+    d = Drone()
+    d.tick()
+    sends = [d.tick().send_state for _ in range(100)]  # one second
+    period = SmConfig.default().state_period_ms // TICK_MS
+    assert sum(sends) == 1000 // SmConfig.default().state_period_ms
+    assert sends.index(True) == period - 2
+
+
+def test_state_message_fields():
+    d = ready_drone(points=((4.0, 0.0), (5.0, 0.0)))
+    msg = d.state_msg()
+    assert isinstance(msg, StateMsg)
+    assert msg.state == State.READY
+    assert (msg.waypoint_count, msg.waypoint_index, msg.plan_id) == (2, 0, 1)
+    assert msg.time_ms == d.now
+
+
+def test_non_finite_pose_holds_instead_of_flying_blind():
+    d = ready_drone()
+    d.tick(3, perceive=True)
+    d.detect_none()
+    last = Pose(0.5, 0.1, 0.3, 10.0)
+    assert d.sm.step(d.now + 10, last).setpoint == Setpoint.VELOCITY
+    out = d.sm.step(d.now + 20, Pose(math.nan, 0.0, 0.3, 0.0))
+    assert out.setpoint == Setpoint.HOLD
+    assert (out.x, out.y) == (pytest.approx(last.x), pytest.approx(last.y))
+
+
+def test_detection_box_reaches_the_planner():
+    d = ready_drone()
+    box = Detection(
+        frame_seq=42,
+        capture_ms=0,
+        obstacle_class=ObstacleClass.LARGE,
+        score=0.9,
+        xm=60.0,
+        ym=40.0,
+        xM=250.0,
+        yM=200.0,
+        img_w=324,
+        img_h=244,
+    )
+    assert d.send(box.serialize()) == 0
+    out = d.tick()
+    assert out.plan.risk > 0 and out.plan.safety < 1
+    assert out.plan.v_rep != 0
+
+
+def _without_rx_errors(sm: StateMachine) -> bytes:
+    raw = bytearray(sm.snapshot())
+    offset = ffi.offsetof("sm_t", "rx_errors")
+    raw[offset : offset + 2] = b"\0\0"
+    return bytes(raw)
+
+
+@pytest.mark.parametrize(
+    "packet",
+    [
+        b"",
+        b"\x01",
+        bytes([lib.NAV_MSG_COMMAND, 9]) + bytes(7),  # other protocol version
+        bytes([lib.NAV_MSG_COMMAND, 1, 0, 0, 99, 0, 0, 0, 0]),  # unknown command
+        bytes([lib.NAV_MSG_STATE]) + bytes(18),  # a downlink type sent up
+        bytes([200]) + bytes(10),
+    ],
+)
+def test_malformed_packets_change_nothing_but_the_error_count(packet):
+    d = ready_drone()
+    before = _without_rx_errors(d.sm)
+    errors = d.sm.rx_errors
+    assert d.send(packet) < 0
+    assert d.sm.rx_errors == errors + 1
+    assert _without_rx_errors(d.sm) == before
+
+
+@settings(max_examples=500, deadline=None)
+@given(packet=st.binary(max_size=40))
+def test_random_packets_never_corrupt_the_machine(packet):
+    d = Drone()
+    d.command(CommandKind.TAKEOFF)
+    before = _without_rx_errors(d.sm)
+    rc = d.send(packet)
+    if rc < 0:
+        assert _without_rx_errors(d.sm) == before
+    out = d.tick()
+    assert all(math.isfinite(v) for v in (out.x, out.y, out.z, out.vx, out.yaw_rate))
