@@ -35,20 +35,25 @@ void planner_config_default(planner_config_t *cfg) {
 }
 
 int planner_config_check(const planner_config_t *cfg) {
-  const float all[] = {cfg->k_vel,    cfg->alpha,        cfg->beta,
-                       cfg->v_max,    cfg->yaw_rate_max, cfg->dt,
-                       cfg->margin_px, cfg->risk_min,    cfg->risk_max,
-                       cfg->target_radius};
-  if (!finite_all(all, (int)(sizeof all / sizeof all[0]))) {
-    return PLANNER_ERR_INVALID;
+  /* Ranges in field order. The filters need a weight in (0, 1] (0 would
+   * freeze them for ever); the upper bounds are far beyond any sensible
+   * tuning of a nano-drone and keep every intermediate value finite (k_vel
+   * bounds |v_rep|, dt the yaw rate). NaN and inf fail every comparison. */
+  static const float lo[] = {0.0f, 1e-6f, 1e-6f, 0.0f, 0.0f,
+                             0.001f, 0.0f, 0.0f, 0.0f, 1e-6f};
+  static const float hi[] = {PLANNER_MAX_K_VEL, 1.0f, 1.0f, PLANNER_MAX_V,
+                             PLANNER_MAX_YAW_RATE, 10.0f, 10000.0f, 10.0f,
+                             10.0f, 100.0f};
+  const float v[] = {cfg->k_vel,    cfg->alpha,        cfg->beta,
+                     cfg->v_max,    cfg->yaw_rate_max, cfg->dt,
+                     cfg->margin_px, cfg->risk_min,    cfg->risk_max,
+                     cfg->target_radius};
+  for (unsigned i = 0; i < sizeof v / sizeof v[0]; i++) {
+    if (!(v[i] >= lo[i] && v[i] <= hi[i])) {
+      return PLANNER_ERR_INVALID;
+    }
   }
-  /* The filters need a weight in (0, 1]; 0 would freeze them for ever. */
-  bool ok = cfg->k_vel >= 0.0f && cfg->alpha > 0.0f && cfg->alpha <= 1.0f &&
-            cfg->beta > 0.0f && cfg->beta <= 1.0f && cfg->v_max >= 0.0f &&
-            cfg->yaw_rate_max >= 0.0f && cfg->dt > 0.0f &&
-            cfg->margin_px >= 0.0f && cfg->risk_min >= 0.0f &&
-            cfg->risk_max > cfg->risk_min && cfg->target_radius > 0.0f;
-  return ok ? PLANNER_OK : PLANNER_ERR_INVALID;
+  return cfg->risk_max > cfg->risk_min ? PLANNER_OK : PLANNER_ERR_INVALID;
 }
 
 void planner_init(planner_t *p, const planner_config_t *cfg) {

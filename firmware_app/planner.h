@@ -33,6 +33,11 @@
  * far more than a 7-minute flight visits. */
 #define PLANNER_MAX_WAYPOINTS 16
 
+/* Upper bounds of planner_config_check (see there). */
+#define PLANNER_MAX_K_VEL 10
+#define PLANNER_MAX_V 5
+#define PLANNER_MAX_YAW_RATE 720
+
 /* Status codes. */
 #define PLANNER_OK 0
 #define PLANNER_ERR_INVALID -1

@@ -16,6 +16,12 @@ static uint32_t elapsed_ms(uint32_t now, uint32_t since) { return now - since; }
 
 static float seconds(uint32_t ms) { return (float)ms * 0.001f; }
 
+/* A ramp starts from the estimated height, within what a room can hold: an
+ * estimate gone wild must not stretch a landing for minutes. */
+static float ramp_start(float z) {
+  return z < 0.0f ? 0.0f : (z > 2.0f * SM_MAX_HEIGHT ? 2.0f * SM_MAX_HEIGHT : z);
+}
+
 static bool pose_finite(const sm_pose_t *p) {
   return isfinite(p->x) && isfinite(p->y) && isfinite(p->z) &&
          isfinite(p->yaw_deg);
@@ -40,18 +46,19 @@ void sm_config_default(sm_config_t *cfg) {
 }
 
 int sm_config_check(const sm_config_t *cfg) {
-  if (!(isfinite(cfg->takeoff_height) && isfinite(cfg->climb_rate) &&
-        isfinite(cfg->land_rate) && isfinite(cfg->height_tolerance) &&
-        isfinite(cfg->landed_height))) {
-    return SM_ERR_INVALID;
+  /* takeoff_height, climb_rate, land_rate, height_tolerance, landed_height:
+   * the two thresholds stay below the lowest flight height (0.1 m), or a
+   * takeoff would end at once. NaN and inf fail every comparison. */
+  static const float lo[] = {SM_MIN_HEIGHT, 1e-3f, 1e-3f, 1e-3f, 1e-3f};
+  static const float hi[] = {SM_MAX_HEIGHT, 2.0f, 2.0f, 0.09f, 0.09f};
+  const float v[] = {cfg->takeoff_height, cfg->climb_rate, cfg->land_rate,
+                     cfg->height_tolerance, cfg->landed_height};
+  for (unsigned i = 0; i < sizeof v / sizeof v[0]; i++) {
+    if (!(v[i] >= lo[i] && v[i] <= hi[i])) {
+      return SM_ERR_INVALID;
+    }
   }
-  bool ok = cfg->takeoff_height >= SM_MIN_HEIGHT &&
-            cfg->takeoff_height <= SM_MAX_HEIGHT && cfg->climb_rate > 0.0f &&
-            cfg->climb_rate <= 2.0f && cfg->land_rate > 0.0f &&
-            cfg->land_rate <= 2.0f && cfg->height_tolerance > 0.0f &&
-            cfg->height_tolerance < SM_MIN_HEIGHT && cfg->landed_height > 0.0f &&
-            cfg->landed_height < SM_MIN_HEIGHT &&
-            cfg->perception_timeout_ms > 0 && cfg->link_timeout_ms > 0 &&
+  bool ok = cfg->perception_timeout_ms > 0 && cfg->link_timeout_ms > 0 &&
             cfg->state_period_ms > 0;
   return ok ? SM_OK : SM_ERR_INVALID;
 }
@@ -77,7 +84,7 @@ static void begin_landing(sm_t *sm, uint32_t now_ms) {
   sm->climbing = false;
   sm->perception_hold = false;
   sm->phase_start_ms = now_ms;
-  sm->ramp_z = sm->last_pose.z > 0.0f ? sm->last_pose.z : 0.0f;
+  sm->ramp_z = ramp_start(sm->last_pose.z);
   sm->hold = sm->last_pose;
   sm->state_dirty = true;
 }
@@ -108,7 +115,7 @@ static sm_result_t apply_command(sm_t *sm, uint32_t now_ms,
     sm->emergency = false;
     sm->has_flown = true;
     sm->phase_start_ms = now_ms;
-    sm->ramp_z = sm->last_pose.z > 0.0f ? sm->last_pose.z : 0.0f;
+    sm->ramp_z = ramp_start(sm->last_pose.z);
     sm->hold = sm->last_pose;
     return SM_RESULT_ACCEPTED;
   }
@@ -307,9 +314,10 @@ void sm_step(sm_t *sm, uint32_t now_ms, const sm_pose_t *pose,
     emit(sm, SM_EVENT_HOVERING);
   }
   if (sm->state == SM_STATE_STOPPING) {
-    uint32_t ramp_ms = (uint32_t)(sm->ramp_z / sm->cfg.land_rate * 1000.0f);
+    /* In float seconds: a huge (finite) estimate must not overflow a cast. */
+    float limit_s = sm->ramp_z / sm->cfg.land_rate + seconds(sm->cfg.land_settle_ms);
     if (now_pose->z <= sm->cfg.landed_height ||
-        elapsed_ms(now_ms, sm->phase_start_ms) > ramp_ms + sm->cfg.land_settle_ms) {
+        seconds(elapsed_ms(now_ms, sm->phase_start_ms)) > limit_s) {
       sm->state = SM_STATE_GROUND;
       sm->airborne = false;
       emit(sm, SM_EVENT_LANDED);

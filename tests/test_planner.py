@@ -157,6 +157,10 @@ def test_invalid_config_is_refused():
         PlannerConfig.default().replace(risk_max=0.1).to_c()
     with pytest.raises(ValueError):
         PlannerConfig.default().replace(dt=math.nan).to_c()
+    with pytest.raises(ValueError):  # would overflow v_rep to inf
+        PlannerConfig.default().replace(k_vel=1e30).to_c()
+    with pytest.raises(ValueError):
+        PlannerConfig.default().replace(v_max=math.inf).to_c()
 
 
 # ---- properties for any finite input ----

@@ -139,6 +139,31 @@ def test_takeoff_climbs_then_hovers_at_the_nominal_height():
     assert StateFlag.AIRBORNE in StateFlag(d.state_msg().flags)
 
 
+@pytest.mark.parametrize(
+    "change",
+    [
+        {"takeoff_height": 0.05},
+        {"takeoff_height": 3.0},
+        {"land_rate": 0.0},
+        {"landed_height": 0.2},  # above the lowest flight height
+        {"climb_rate": math.nan},
+        {"link_timeout_ms": 0},
+    ],
+)
+def test_invalid_configuration_is_refused(change):
+    with pytest.raises(ValueError):
+        SmConfig.default().replace(**change).to_c()
+
+
+def test_huge_estimate_while_landing_stays_defined():
+    d = hovering_drone()
+    d.command(CommandKind.STOP)
+    d.pose = Pose(0.0, 0.0, 3e24, 0.0)
+    d.freeze_z = True
+    d.until(lambda d: d.sm.state == State.GROUND, limit_ms=10_000)
+    assert d.tick().setpoint == Setpoint.MOTORS_OFF
+
+
 def test_takeoff_height_argument_and_its_range():
     d = Drone()
     assert d.command(CommandKind.TAKEOFF, arg=0.5) == 0
