@@ -50,12 +50,9 @@
 
 /* The control tick; sm.c's timeouts assume it is about 10 ms. */
 #define NANONAV_TICK_MS 10u
-/* Outside READY, PLAN goes out at this period only (it holds no news). */
-#define NANONAV_PLAN_IDLE_PERIOD_MS 100u
 #define NANONAV_PRIORITY COMMANDER_PRIORITY_HIGHLEVEL
 
-/* Tuning limits of the PARAM group, tighter than planner_config_check: a
- * finite but absurd k_vel (1e30) would pass it and overflow v_rep to inf. */
+/* Tuning limits of the PARAM group, tighter than planner_config_check's. */
 #define NANONAV_K_VEL_MAX 10.0f /* the paper sweeps 0.5 .. 2 */
 #define NANONAV_V_MAX_MAX 2.0f  /* m/s, far above the paper's 1 m/s */
 
@@ -197,30 +194,12 @@ static void updateLog(const sm_output_t *out, const nav_state_t *st) {
 }
 
 /* STATE first: it is the one the OCU must not miss. */
-static void sendTelemetry(uint32_t nowMs, const sm_pose_t *pose, const sm_output_t *out,
-                          const nav_state_t *st, uint32_t *lastPlanMs) {
-  uint8_t buf[NAV_MTU];
-  int n;
-  if (out->send_state) {
-    n = nav_encode_state(st, buf, sizeof buf);
-    if (n > 0 && !appchannelSendDataPacket(buf, (size_t)n)) {
-      sm.state_dirty = true; /* queue full: try again next tick */
-    }
-  }
-  const nav_pose_t p = {
-      .time_ms = nowMs, .x = pose->x, .y = pose->y, .z = pose->z, .yaw_deg = pose->yaw_deg};
-  n = nav_encode_pose(&p, buf, sizeof buf); /* refuses a non-finite estimate */
-  if (n > 0) {
-    (void)appchannelSendDataPacket(buf, (size_t)n);
-  }
-  if (out->setpoint == SM_SETPOINT_VELOCITY ||
-      nowMs - *lastPlanMs >= NANONAV_PLAN_IDLE_PERIOD_MS) {
-    nav_plan_t plan;
-    sm_plan_message(&sm, nowMs, out, &plan);
-    n = nav_encode_plan(&plan, buf, sizeof buf);
-    if (n > 0) {
-      (void)appchannelSendDataPacket(buf, (size_t)n);
-      *lastPlanMs = nowMs;
+static void sendTelemetry(uint32_t nowMs, const sm_pose_t *pose, const sm_output_t *out) {
+  sm_downlink_t dl;
+  sm_downlink(&sm, nowMs, pose, out, &dl);
+  for (int i = 0; i < dl.count; i++) {
+    if (!appchannelSendDataPacket(dl.data[i], dl.len[i]) && i == 0 && out->send_state) {
+      sm.state_dirty = true; /* queue full: STATE goes again next tick */
     }
   }
 }
@@ -236,7 +215,6 @@ void appMain(void) {
 
   uint8_t rx[NAV_MTU];
   sm_setpoint_kind_t lastKind = SM_SETPOINT_NONE;
-  uint32_t lastPlanMs = 0;
   TickType_t nextTick = xTaskGetTickCount() + M2T(NANONAV_TICK_MS);
 
   for (;;) {
@@ -263,7 +241,7 @@ void appMain(void) {
     nav_state_t st;
     sm_state_message(&sm, nowMs, &st);
     updateLog(&out, &st);
-    sendTelemetry(nowMs, &pose, &out, &st, &lastPlanMs);
+    sendTelemetry(nowMs, &pose, &out);
 
     nextTick += M2T(NANONAV_TICK_MS);
     if ((int32_t)(xTaskGetTickCount() - nextTick) > 0) {

@@ -429,3 +429,33 @@ void sm_plan_message(const sm_t *sm, uint32_t now_ms, const sm_output_t *out,
   msg->v_rep = out->plan.v_rep;
   msg->risk = out->plan.risk;
 }
+
+/* sm.h spells the sizes out for cffi, which reads no preprocessor macros. */
+_Static_assert(sizeof(((sm_downlink_t *)0)->data[0]) == NAV_MTU, "packet size");
+_Static_assert(sizeof(((sm_downlink_t *)0)->len) == SM_MAX_DOWNLINK, "packets");
+
+static void add_packet(sm_downlink_t *dl, int n) {
+  if (n > 0) {
+    dl->len[dl->count++] = (uint8_t)n;
+  }
+}
+
+int sm_downlink(sm_t *sm, uint32_t now_ms, const sm_pose_t *pose,
+                const sm_output_t *out, sm_downlink_t *dl) {
+  dl->count = 0;
+  if (out->send_state) {
+    nav_state_t st;
+    sm_state_message(sm, now_ms, &st);
+    add_packet(dl, nav_encode_state(&st, dl->data[dl->count], NAV_MTU));
+  }
+  const nav_pose_t p = {now_ms, pose->x, pose->y, pose->z, pose->yaw_deg};
+  add_packet(dl, nav_encode_pose(&p, dl->data[dl->count], NAV_MTU));
+  if (out->setpoint == SM_SETPOINT_VELOCITY ||
+      elapsed_ms(now_ms, sm->last_plan_ms) >= SM_PLAN_IDLE_PERIOD_MS) {
+    nav_plan_t plan;
+    sm_plan_message(sm, now_ms, out, &plan);
+    add_packet(dl, nav_encode_plan(&plan, dl->data[dl->count], NAV_MTU));
+    sm->last_plan_ms = now_ms;
+  }
+  return dl->count;
+}

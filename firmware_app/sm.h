@@ -109,6 +109,17 @@ typedef struct {
   bool send_state;        /* something changed, or the heartbeat is due */
 } sm_output_t;
 
+/* Up to three packets a tick (see sm_downlink). */
+#define SM_MAX_DOWNLINK 3
+/* PLAN telemetry period while the planner does not drive, ms. */
+#define SM_PLAN_IDLE_PERIOD_MS 100
+
+typedef struct {
+  int count;
+  uint8_t len[3];      /* SM_MAX_DOWNLINK */
+  uint8_t data[3][30]; /* SM_MAX_DOWNLINK x NAV_MTU */
+} sm_downlink_t;
+
 typedef struct {
   sm_config_t cfg;
   planner_t planner;
@@ -128,6 +139,7 @@ typedef struct {
   uint32_t last_uplink_ms;     /* any valid uplink packet */
   uint32_t last_detection_ms;  /* any valid DETECTION */
   uint32_t last_state_ms;      /* the last STATE heartbeat */
+  uint32_t last_plan_ms;       /* the last PLAN telemetry */
   uint32_t phase_start_ms;     /* start of the climb or the landing */
   uint32_t last_frame_seq;     /* the last frame observed */
   bool clock_started;          /* the times above are valid */
@@ -169,5 +181,12 @@ void sm_state_message(const sm_t *sm, uint32_t now_ms, nav_state_t *msg);
 /* The PLAN message for a step's output. */
 void sm_plan_message(const sm_t *sm, uint32_t now_ms, const sm_output_t *out,
                      nav_plan_t *msg);
+
+/* The downlink packets of one tick, in send order: STATE when
+ * out->send_state, POSE always (but for a non-finite estimate), PLAN every
+ * tick while the planner drives, else every SM_PLAN_IDLE_PERIOD_MS. The
+ * firmware and the simulator both send exactly these. Returns the count. */
+int sm_downlink(sm_t *sm, uint32_t now_ms, const sm_pose_t *pose,
+                const sm_output_t *out, sm_downlink_t *dl);
 
 #endif /* NANONAV_SM_H */

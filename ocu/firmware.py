@@ -252,6 +252,7 @@ class StateMachine:
         )
         self._out = ffi.new("sm_output_t *")
         self._pose = ffi.new("sm_pose_t *")
+        self._downlink = ffi.new("sm_downlink_t *")
 
     def handle_packet(self, now_ms: int, data: bytes) -> int:
         """Feeds one uplink packet; returns 0 or the NAV_ERR_* code of a bad one.
@@ -278,6 +279,13 @@ class StateMachine:
             plan=struct_to_dataclass(PlannerOutput, o.plan),
             send_state=bool(o.send_state),
         )
+
+    def downlink(self, now_ms: int) -> list[bytes]:
+        """The downlink packets of the last step (STATE, POSE, PLAN), as the
+        firmware sends them: sm_downlink decides which go out."""
+        dl = self._downlink
+        lib.sm_downlink(self._sm, now_ms & 0xFFFFFFFF, self._pose, self._out, dl)
+        return [bytes(ffi.buffer(dl.data[i], dl.len[i])) for i in range(dl.count)]
 
     def state_packet(self, now_ms: int) -> bytes:
         """The encoded STATE message describing the machine now."""

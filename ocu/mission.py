@@ -1,0 +1,407 @@
+"""Mission control: the OCU's side of the shared state machine (paper Sec. III-A).
+
+The OCU is the master: it uploads the plan, commands takeoff, waits for
+hovering, commands start, follows the drone through ready, commands stop at
+the final waypoint and waits for ground. Every command is resent every 100 ms
+with the same sequence number until the drone's STATE confirms it (the drone
+treats resends as one command). Any timeout, error or cancellation (Ctrl-C)
+lands the drone: the OCU never leaves a drone flying without a plan.
+
+`DroneLink` is the downlink half: it reads the radio, decodes STATE, POSE and
+PLAN, counts malformed packets, and lets coroutines wait for a condition.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import logging
+import time
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, field
+
+from ocu.firmware import CommandResult, Event, State, StateFlag
+from ocu.protocol import (
+    Command,
+    CommandKind,
+    Plan,
+    Pose,
+    ProtocolError,
+    parse_downlink,
+    waypoint_chunks,
+)
+from ocu.protocol import State as StateMsg
+from ocu.radio import LinkError, RadioLink
+from ocu.telemetry import EventKind, PoseRecord, RunLog
+
+log = logging.getLogger(__name__)
+
+#: Resend period of an unconfirmed command: the paper's OCU resends until the
+#: drone answers; 100 ms is a few radio round trips and well inside the
+#: drone's 3 s link timeout.
+COMMAND_PERIOD_S = 0.1
+#: While nothing is to be confirmed, the last command is resent this often so
+#: that the drone's link watchdog sees the OCU alive even without a camera.
+KEEPALIVE_PERIOD_S = 0.5
+
+
+class MissionError(RuntimeError):
+    """The mission cannot go on (a refusal, a timeout, a lost link)."""
+
+
+@dataclass(frozen=True)
+class MissionTimeouts:
+    """Seconds each phase may take before the mission aborts and lands."""
+
+    confirm: float = 2.0  # a command to be confirmed by STATE
+    plan: float = 3.0  # the plan upload
+    takeoff: float = 10.0  # takeoff to hovering
+    flight: float = 120.0  # start to the final waypoint
+    landing: float = 15.0  # stop to ground
+
+
+@dataclass
+class DroneStatus:
+    """What the OCU knows of one drone, from its downlink."""
+
+    state: StateMsg | None = None
+    pose: Pose | None = None
+    plan: Plan | None = None
+    packets: int = 0
+    malformed: int = 0
+    events: list[tuple[float, Event, int]] = field(default_factory=list)
+
+
+class DroneLink:
+    """Reads one drone's downlink and tracks its status."""
+
+    def __init__(self, link: RadioLink, drone_id: int = 0, runlog: RunLog | None = None) -> None:
+        self.link = link
+        self.drone_id = drone_id
+        self.runlog = runlog
+        self.status = DroneStatus()
+        self._changed = asyncio.Condition()
+        self._task: asyncio.Task[None] | None = None
+        self._failure: BaseException | None = None
+
+    def start(self) -> None:
+        if self._task is None:
+            self._task = asyncio.get_running_loop().create_task(self._read())
+
+    async def stop(self) -> None:
+        if self._task is not None:
+            self._task.cancel()
+            with contextlib.suppress(asyncio.CancelledError):
+                await self._task
+            self._task = None
+
+    async def _read(self) -> None:
+        try:
+            async for packet in self.link:
+                await self._handle(packet)
+        except LinkError as exc:
+            self._failure = exc
+            log.error("drone %d: radio link failed: %s", self.drone_id, exc)
+            if self.runlog:
+                self.runlog.event(EventKind.ERROR, f"radio link failed: {exc}", self.drone_id)
+        finally:
+            async with self._changed:
+                self._changed.notify_all()
+
+    async def _handle(self, packet: bytes) -> None:
+        try:
+            msg = parse_downlink(packet)
+        except ProtocolError as exc:
+            self.status.malformed += 1
+            if self.status.malformed <= 10 or self.status.malformed % 100 == 0:
+                log.warning(
+                    "drone %d: malformed downlink packet #%d (%s, %d bytes)",
+                    self.drone_id,
+                    self.status.malformed,
+                    exc,
+                    len(packet),
+                )
+            return
+        self.status.packets += 1
+        if isinstance(msg, Pose):
+            self.status.pose = msg
+            if self.runlog:
+                self.runlog.pose(
+                    PoseRecord(
+                        self.drone_id,
+                        msg.time_ms,
+                        msg.x,
+                        msg.y,
+                        msg.z,
+                        msg.yaw_deg,
+                        time.monotonic(),
+                    )
+                )
+            return
+        if isinstance(msg, Plan):
+            self.status.plan = msg
+            return
+        self._on_state(msg)
+        async with self._changed:
+            self._changed.notify_all()
+
+    def _on_state(self, msg: StateMsg) -> None:
+        old = self.status.state
+        self.status.state = msg
+        if old is None or old.state != msg.state:
+            name = State(msg.state).name.lower()
+            log.info("drone %d: state %s", self.drone_id, name)
+            if self.runlog:
+                self.runlog.event(EventKind.STATE, name, self.drone_id, state=msg.state)
+        if old is None or old.event_count != msg.event_count:
+            try:
+                event = Event(msg.event)
+            except ValueError:
+                event = Event.NONE
+            self.status.events.append((time.monotonic(), event, msg.waypoint_index))
+            if event in (Event.WAYPOINT_REACHED, Event.FINAL_REACHED) or (
+                event not in (Event.COMMAND_ACCEPTED, Event.NONE)
+            ):
+                log.info(
+                    "drone %d: %s (waypoint %d/%d)",
+                    self.drone_id,
+                    event.name.lower(),
+                    msg.waypoint_index,
+                    msg.waypoint_count,
+                )
+            if self.runlog:
+                self.runlog.event(
+                    EventKind.EVENT,
+                    event.name.lower(),
+                    self.drone_id,
+                    waypoint_index=msg.waypoint_index,
+                    event_count=msg.event_count,
+                    flags=msg.flags,
+                )
+
+    async def wait_for(
+        self, predicate: Callable[[StateMsg], bool], timeout: float, what: str
+    ) -> StateMsg:
+        """The first STATE that satisfies predicate; MissionError after timeout."""
+
+        def ready() -> bool:
+            if self._failure is not None or (self._task is not None and self._task.done()):
+                return True
+            s = self.status.state
+            return s is not None and predicate(s)
+
+        try:
+            async with self._changed:
+                await asyncio.wait_for(self._changed.wait_for(ready), timeout)
+        except TimeoutError:
+            raise MissionError(f"timed out after {timeout:.1f} s waiting for {what}") from None
+        if self._failure is not None:
+            raise MissionError(f"radio link failed while waiting for {what}") from self._failure
+        if self._task is not None and self._task.done():
+            raise MissionError(f"radio link closed while waiting for {what}")
+        assert self.status.state is not None
+        return self.status.state
+
+
+@dataclass
+class MissionResult:
+    completed: bool  # the final waypoint was reached and the drone landed
+    aborted: str | None  # why the mission landed early
+    waypoint_events: list[tuple[float, int]] = field(default_factory=list)
+    duration_s: float = 0.0  # start command to final waypoint
+
+
+class Mission:
+    """One drone's mission: plan, takeoff, start, follow, stop, ground."""
+
+    def __init__(
+        self,
+        link: RadioLink,
+        waypoints: Sequence[tuple[float, float]],
+        *,
+        drone: DroneLink | None = None,
+        height: float = 0.0,
+        timeouts: MissionTimeouts | None = None,
+        plan_id: int = 1,
+        runlog: RunLog | None = None,
+        drone_id: int = 0,
+        command_period_s: float = COMMAND_PERIOD_S,
+    ) -> None:
+        self.link = link
+        self.drone = drone or DroneLink(link, drone_id, runlog)
+        self.chunks = waypoint_chunks(plan_id, list(waypoints))  # validates the plan
+        self.waypoints = list(waypoints)
+        self.plan_id = plan_id
+        self.height = height
+        self.timeouts = timeouts or MissionTimeouts()
+        self.runlog = runlog
+        self.drone_id = drone_id
+        self.command_period_s = command_period_s
+        self._seq = 0
+        self._last_command: bytes | None = None
+        self._keepalive: asyncio.Task[None] | None = None
+
+    # -- sending
+
+    async def _send(self, packet: bytes) -> None:
+        try:
+            await self.link.send(packet)
+        except LinkError as exc:
+            raise MissionError(f"radio send failed: {exc}") from exc
+
+    def _new_command(self, kind: CommandKind, arg: float = 0.0) -> Command:
+        self._seq = (self._seq + 1) & 0xFFFF
+        cmd = Command(seq=self._seq, command=kind, arg=arg)
+        self._last_command = cmd.serialize()
+        if self.runlog:
+            self.runlog.event(
+                EventKind.COMMAND, kind.name.lower(), self.drone_id, seq=self._seq, arg=arg
+            )
+        log.info("drone %d: command %s (seq %d)", self.drone_id, kind.name.lower(), self._seq)
+        return cmd
+
+    async def _command(self, kind: CommandKind, arg: float = 0.0) -> None:
+        """Sends a command until STATE confirms it; MissionError if refused."""
+        cmd = self._new_command(kind, arg)
+        packet = cmd.serialize()
+
+        def answered(s: StateMsg) -> bool:
+            return s.last_cmd_seq == cmd.seq and s.last_cmd_result != CommandResult.NONE
+
+        deadline = time.monotonic() + self.timeouts.confirm
+        while True:
+            await self._send(packet)
+            s = self.drone.status.state
+            if s is not None and answered(s):
+                break
+            remaining = deadline - time.monotonic()
+            if remaining <= 0:
+                raise MissionError(f"the drone did not confirm {kind.name.lower()}")
+            with contextlib.suppress(MissionError):
+                await self.drone.wait_for(
+                    answered, min(self.command_period_s, remaining), "confirmation"
+                )
+            if self.drone._failure is not None:
+                raise MissionError("radio link failed") from self.drone._failure
+            s = self.drone.status.state
+            if s is not None and answered(s):
+                break
+        result = CommandResult(s.last_cmd_result)
+        if result != CommandResult.ACCEPTED:
+            raise MissionError(
+                f"the drone refused {kind.name.lower()}: {result.name.lower()} "
+                f"(state {State(s.state).name.lower()})"
+            )
+
+    async def _keep_alive(self) -> None:
+        while True:
+            await asyncio.sleep(KEEPALIVE_PERIOD_S)
+            if self._last_command is not None:
+                with contextlib.suppress(LinkError):
+                    await self.link.send(self._last_command)
+
+    async def _upload_plan(self) -> None:
+        def loaded(s: StateMsg) -> bool:
+            return s.plan_id == self.plan_id and s.waypoint_count == len(self.waypoints)
+
+        deadline = time.monotonic() + self.timeouts.plan
+        while True:
+            for chunk in self.chunks:
+                await self._send(chunk.serialize())
+            with contextlib.suppress(MissionError):
+                await self.drone.wait_for(loaded, self.command_period_s, "the plan")
+            s = self.drone.status.state
+            if s is not None and loaded(s):
+                break
+            if s is not None and s.event == Event.PLAN_REFUSED:
+                raise MissionError("the drone refused the plan")
+            if time.monotonic() > deadline:
+                raise MissionError("the drone did not confirm the plan")
+        if self.runlog:
+            self.runlog.event(
+                EventKind.EVENT, "plan uploaded", self.drone_id, waypoints=self.waypoints
+            )
+
+    # -- the mission
+
+    async def run(self) -> MissionResult:
+        """Flies the mission; on any failure or cancellation the drone lands."""
+        self.drone.start()
+        self._keepalive = asyncio.get_running_loop().create_task(self._keep_alive())
+        result = MissionResult(completed=False, aborted=None)
+        try:
+            await self.drone.wait_for(lambda s: True, self.timeouts.confirm, "the drone's STATE")
+            s = self.drone.status.state
+            assert s is not None
+            if s.state != State.GROUND or StateFlag.AIRBORNE in StateFlag(s.flags):
+                raise MissionError(
+                    f"the drone is not on the ground (state {State(s.state).name.lower()})"
+                )
+            await self._upload_plan()
+            await self._command(CommandKind.TAKEOFF, self.height)
+            await self.drone.wait_for(
+                lambda s: s.state == State.HOVERING, self.timeouts.takeoff, "hovering"
+            )
+            await self._command(CommandKind.START)
+            started = time.monotonic()
+            await self.drone.wait_for(
+                lambda s: s.state == State.READY, self.timeouts.confirm, "ready"
+            )
+            await self.drone.wait_for(
+                lambda s: bool(s.flags & StateFlag.PLAN_DONE) or s.state != State.READY,
+                self.timeouts.flight,
+                "the final waypoint",
+            )
+            s = self.drone.status.state
+            if not (s.flags & StateFlag.PLAN_DONE):
+                raise MissionError(f"the drone left ready (state {State(s.state).name.lower()})")
+            result.duration_s = time.monotonic() - started
+            await self._command(CommandKind.STOP)
+            await self.drone.wait_for(
+                lambda s: s.state == State.GROUND, self.timeouts.landing, "ground"
+            )
+            result.completed = True
+        except BaseException as exc:  # Ctrl-C (CancelledError) included: land first
+            result.aborted = str(exc) or type(exc).__name__
+            log.error("drone %d: mission aborted: %s; landing", self.drone_id, result.aborted)
+            if self.runlog:
+                self.runlog.event(
+                    EventKind.ERROR, f"mission aborted: {result.aborted}", self.drone_id
+                )
+            await asyncio.shield(self.land())
+            if not isinstance(exc, MissionError):
+                raise
+        finally:
+            if self._keepalive is not None:
+                self._keepalive.cancel()
+        result.waypoint_events = [
+            (t, wp)
+            for t, e, wp in self.drone.status.events
+            if e in (Event.WAYPOINT_REACHED, Event.FINAL_REACHED)
+        ]
+        return result
+
+    async def land(self) -> bool:
+        """Brings the drone down: stop until it lands; True once on the ground.
+
+        Never raises: it is the last thing the OCU does for a drone. If the
+        link is gone the drone's own watchdog lands it within 3 s.
+        """
+        try:
+            s = self.drone.status.state
+            if s is None or (s.state == State.GROUND and not s.flags & StateFlag.AIRBORNE):
+                return True
+            if s.state != State.STOPPING:
+                with contextlib.suppress(MissionError):
+                    await self._command(CommandKind.STOP)
+            await self.drone.wait_for(
+                lambda s: s.state == State.GROUND, self.timeouts.landing, "ground"
+            )
+            return True
+        except Exception as exc:
+            log.error(
+                "drone %d: could not confirm the landing (%s); its link watchdog lands it",
+                self.drone_id,
+                exc,
+            )
+            return False

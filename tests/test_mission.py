@@ -1,0 +1,131 @@
+"""Mission control against the drone's real C, in real time over a radio link
+(in memory, lossy where said): the whole state-machine handshake."""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+
+import pytest
+
+from ocu.crtp_udp import Impairment
+from ocu.firmware import State, StateMachine
+from ocu.mission import DroneLink, Mission, MissionError, MissionTimeouts
+from ocu.onboard import LagAirframe, OnboardApp, serve_link
+from ocu.protocol import Detection
+from ocu.radio import MemoryLink
+
+pytestmark = [pytest.mark.integration, pytest.mark.timeout(60)]
+
+FAST = MissionTimeouts(confirm=2.0, plan=2.0, takeoff=5.0, flight=15.0, landing=8.0)
+
+
+@contextlib.asynccontextmanager
+async def drone_and_ocu(uplink: Impairment | None = None, downlink: Impairment | None = None):
+    ocu_link, drone_link = MemoryLink.pair(uplink=uplink, downlink=downlink)
+    await ocu_link.open()
+    await drone_link.open()
+    app = OnboardApp(StateMachine(), LagAirframe())
+    drone_task = asyncio.get_running_loop().create_task(serve_link(app, drone_link))
+    try:
+        yield app, ocu_link, drone_link
+    finally:
+        drone_task.cancel()
+        with contextlib.suppress(asyncio.CancelledError):
+            await drone_task
+        await ocu_link.close()
+        await drone_link.close()
+
+
+async def perceive_nothing(link: MemoryLink, period_s: float = 0.1) -> None:
+    """Stands in for the perception pipeline: "no obstacle" at camera rate."""
+    seq = 0
+    while True:
+        seq += 1
+        with contextlib.suppress(Exception):
+            await link.send(Detection.none(seq, 0, 324, 244).serialize())
+        await asyncio.sleep(period_s)
+
+
+async def test_mission_reaches_the_final_waypoint_and_lands():
+    async with drone_and_ocu() as (app, link, _):
+        perception = asyncio.get_running_loop().create_task(perceive_nothing(link))
+        mission = Mission(link, [(0.4, 0.0), (0.8, 0.1)], timeouts=FAST)
+        result = await mission.run()
+        perception.cancel()
+    assert result.completed, result.aborted
+    assert [wp for _, wp in result.waypoint_events] == [1, 1]  # reached 0, then the final
+    assert app.sm.state == State.GROUND
+    assert mission.drone.status.pose is not None
+    assert abs(app.airframe.x - 0.8) < 0.15
+
+
+async def test_commands_get_through_a_lossy_link():
+    lossy = Impairment(loss=0.4, latency_s=0.005, seed=3)
+    async with drone_and_ocu(uplink=lossy, downlink=Impairment(loss=0.3, seed=4)) as (app, link, _):
+        perception = asyncio.get_running_loop().create_task(perceive_nothing(link, 0.05))
+        result = await Mission(link, [(0.3, 0.0)], timeouts=FAST).run()
+        perception.cancel()
+    assert result.completed, result.aborted
+    assert app.sm.state == State.GROUND
+    assert link.stats.lost > 0  # the loss really happened
+
+
+async def test_cancelling_the_mission_lands_the_drone():
+    async with drone_and_ocu() as (app, link, _):
+        perception = asyncio.get_running_loop().create_task(perceive_nothing(link))
+        mission = Mission(link, [(5.0, 0.0)], timeouts=FAST)
+        task = asyncio.get_running_loop().create_task(mission.run())
+        while app.sm.state != State.READY:
+            await asyncio.sleep(0.02)
+        await asyncio.sleep(0.3)
+        task.cancel()  # what Ctrl-C does to the main task
+        with pytest.raises(asyncio.CancelledError):
+            await task
+        perception.cancel()
+        assert app.sm.state == State.GROUND  # landed before the cancellation finished
+        assert app.airframe.z < 0.06
+
+
+async def test_a_refused_plan_aborts_on_the_ground():
+    async with drone_and_ocu() as (app, link, _):
+        mission = Mission(link, [(float(i), 0.0) for i in range(20)], timeouts=FAST)
+        result = await mission.run()
+    assert not result.completed
+    assert "refused the plan" in result.aborted
+    assert app.sm.state == State.GROUND and not app.sm.climbing
+
+
+async def test_a_timeout_lands_the_drone():
+    # A flight timeout far too short for the distance: the OCU must land it.
+    short = MissionTimeouts(confirm=2.0, plan=2.0, takeoff=5.0, flight=0.5, landing=8.0)
+    async with drone_and_ocu() as (app, link, _):
+        perception = asyncio.get_running_loop().create_task(perceive_nothing(link))
+        result = await Mission(link, [(5.0, 0.0)], timeouts=short).run()
+        perception.cancel()
+    assert not result.completed
+    assert "timed out" in result.aborted
+    assert app.sm.state == State.GROUND
+
+
+async def test_malformed_downlink_is_counted_and_survived():
+    async with drone_and_ocu() as (_app, link, drone_side):
+        drone = DroneLink(link)
+        drone.start()
+        for junk in (b"\x81", b"\x82\x01" + b"\xff" * 20, b"\x99garbage"):
+            await drone_side.send(junk)
+        await drone.wait_for(lambda s: True, 2.0, "a STATE")
+        await asyncio.sleep(0.05)
+        assert drone.status.malformed == 3
+        assert drone.status.state.state == State.GROUND
+        await drone.stop()
+
+
+async def test_a_dead_link_is_a_mission_error():
+    async with drone_and_ocu() as (_app, link, _):
+        drone = DroneLink(link)
+        drone.start()
+        await drone.wait_for(lambda s: True, 2.0, "a STATE")
+        link.inject_fault("radio unplugged")
+        with pytest.raises(MissionError, match="link"):
+            await drone.wait_for(lambda s: s.state == State.HOVERING, 2.0, "hovering")
