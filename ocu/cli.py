@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import sys
+import textwrap
 import time
 from pathlib import Path
 
@@ -43,6 +44,63 @@ def _cmd_demo(args: argparse.Namespace) -> int:
     return 0 if result.reached and result.landed and not result.collided else 1
 
 
+def _cmd_fly(args: argparse.Namespace) -> int:
+    import asyncio
+    import logging
+
+    from ocu.detector import DetectorError, OnnxDetector
+    from ocu.mission import MissionTimeouts
+    from ocu.server import DroneSpec, fly, parse_host_port, parse_waypoints
+    from ocu.telemetry import RunLog, format_summary
+
+    logging.basicConfig(
+        level=logging.DEBUG if args.verbose else logging.INFO,
+        format="%(asctime)s %(levelname)-7s %(name)s: %(message)s",
+    )
+    decks = args.deck or ["192.168.4.1:5000"]
+    radios = args.radio or ["radio://0/80/2M/E7E7E7E7E7"]
+    if len(decks) != len(radios):
+        print(f"nanonav fly: {len(decks)} --deck for {len(radios)} --radio: give them in pairs")
+        return 2
+    try:
+        waypoints = parse_waypoints(args.waypoints)
+        specs = [
+            DroneSpec(*parse_host_port(d), radio=r, bayer=args.bayer)
+            for d, r in zip(decks, radios, strict=True)
+        ]
+    except ValueError as exc:
+        print(f"nanonav fly: {exc}")
+        return 2
+    if args.model is None:
+        print("nanonav fly: no detector model: give --model PATH (an ONNX file)")
+        return 2
+    try:
+        detector = OnnxDetector(args.model)
+    except DetectorError as exc:
+        print(f"nanonav fly: {exc}")
+        return 2
+    timeouts = MissionTimeouts(flight=args.flight_timeout)
+    with RunLog.create(args.runs, "fly") as runlog:
+        print(f"run folder: {runlog.folder}")
+        try:
+            report = asyncio.run(
+                fly(
+                    specs, detector, waypoints, height=args.height, runlog=runlog, timeouts=timeouts
+                )
+            )
+        except KeyboardInterrupt:
+            print("interrupted: the drones were told to land")
+            return 130
+        print(format_summary(runlog.summary()))
+    for i, run in enumerate(report.drones):
+        result = run.result
+        status = (
+            "completed" if result and result.completed else f"aborted ({result and result.aborted})"
+        )
+        print(f"drone {i} ({run.spec.radio}): {status}")
+    return 0 if report.completed else 1
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="nanonav",
@@ -75,6 +133,59 @@ def build_parser() -> argparse.ArgumentParser:
     )
     demo.add_argument("--no-plot", action="store_true", help="skip the plot")
     demo.set_defaults(func=_cmd_demo)
+
+    fly = sub.add_parser(
+        "fly",
+        help="fly real (or simulated) drones: the offloading server and mission control",
+        description=textwrap.fill(
+            "Connects to each drone's AI-deck stream (CPX over TCP) and radio (cflib), "
+            "runs the detector on every frame, sends the best detection to the drone, "
+            "and flies the mission: upload the waypoints, take off, start, and land at "
+            "the final waypoint. Ctrl-C, an error or a timeout lands the drones. Give "
+            "--deck and --radio once per drone, in pairs. Everything is logged to a run "
+            "folder under --runs.",
+            width=78,
+        ),
+        epilog=(
+            "examples:\n"
+            "  nanonav fly --model detector.onnx --waypoints '4,0'\n"
+            "  nanonav fly --deck 127.0.0.1:5000 --radio udp://127.0.0.1:19850 "
+            "--model detector.onnx --waypoints '2,0; 4,0'"
+        ),
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
+    fly.add_argument(
+        "--deck",
+        action="append",
+        metavar="HOST:PORT",
+        help="the AI-deck's CPX stream (default 192.168.4.1:5000, the deck's access point)",
+    )
+    fly.add_argument(
+        "--radio",
+        action="append",
+        metavar="URI",
+        help="the drone's cflib URI (default radio://0/80/2M/E7E7E7E7E7; udp://HOST:PORT "
+        "for a simulator)",
+    )
+    fly.add_argument("--model", type=Path, help="the detector, an ONNX model file")
+    fly.add_argument(
+        "--waypoints",
+        default="4,0",
+        help="the plan, 'x,y; x,y' in metres from the take-off point, x forward (default '4,0')",
+    )
+    fly.add_argument(
+        "--height", type=float, default=0.0, help="flight height in m (default: the drone's, 0.3)"
+    )
+    fly.add_argument(
+        "--flight-timeout",
+        type=float,
+        default=120.0,
+        help="seconds from start to the final waypoint before landing anyway (120)",
+    )
+    fly.add_argument("--bayer", action="store_true", help="the camera is the colour module")
+    fly.add_argument("--runs", type=Path, default=Path("runs"), help="where run folders go (runs)")
+    fly.add_argument("-v", "--verbose", action="store_true", help="debug logging")
+    fly.set_defaults(func=_cmd_fly)
     return parser
 
 

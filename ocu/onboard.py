@@ -4,19 +4,22 @@
 `sm_step` at the onboard estimate, the setpoint applied, and the tick's
 downlink packets (`sm_downlink`: STATE, POSE, PLAN). `OnboardApp` does the
 same with a Python airframe in place of the Crazyflie's controllers, and
-`serve_link` runs it in real time on a radio link's drone side.
+`serve` runs it in real time behind a radio link's drone side or a
+CRTP-over-UDP peer (what cflib's ``udp://`` driver talks to).
 """
 
 from __future__ import annotations
 
 import asyncio
 import contextlib
+import inspect
 import math
 import time
-from collections.abc import Callable
+from collections.abc import AsyncIterator, Awaitable, Callable
 from dataclasses import dataclass
-from typing import Protocol
+from typing import Any, Protocol
 
+from ocu.crtp_udp import CrtpUdpPeer
 from ocu.firmware import Pose, Setpoint, SmOutput, StateMachine
 from ocu.radio import LinkError, RadioLink
 
@@ -94,22 +97,23 @@ class OnboardApp:
         return packets
 
 
-async def serve_link(
+async def serve(
     app: OnboardApp,
-    link: RadioLink,
+    packets: AsyncIterator[bytes],
+    send: Callable[[bytes], Awaitable[None] | object],
     *,
     clock: Callable[[], float] = time.monotonic,
     on_tick: Callable[[int, OnboardApp], None] | None = None,
 ) -> None:
-    """Runs the app in real time on the drone side of a link until cancelled:
-    uplink packets are handled as they arrive, the tick runs every 10 ms."""
+    """Runs the app in real time until cancelled: uplink packets are handled
+    as they arrive, the tick runs every 10 ms and its packets go to send."""
     t0 = clock()
 
     def now_ms() -> int:
         return int((clock() - t0) * 1000)
 
     async def receive() -> None:
-        async for packet in link:
+        async for packet in packets:
             app.handle_packet(now_ms(), packet)
 
     receiver = asyncio.get_running_loop().create_task(receive())
@@ -123,10 +127,30 @@ async def serve_link(
             now = now_ms()
             for packet in app.tick(now):
                 with contextlib.suppress(LinkError):
-                    await link.send(packet)
+                    sent = send(packet)
+                    if inspect.isawaitable(sent):
+                        await sent
             if on_tick is not None:
                 on_tick(now, app)
     finally:
         receiver.cancel()
-        with contextlib.suppress(asyncio.CancelledError, LinkError):
+        with contextlib.suppress(asyncio.CancelledError, LinkError, ConnectionError):
             await receiver
+
+
+async def serve_link(app: OnboardApp, link: RadioLink, **kwargs: Any) -> None:
+    """`serve` on the drone side of a radio link (e.g. a MemoryLink pair)."""
+    await serve(app, aiter(link), link.send, **kwargs)
+
+
+async def serve_udp(app: OnboardApp, peer: CrtpUdpPeer, **kwargs: Any) -> None:
+    """`serve` behind a CRTP-over-UDP peer: what cflib's udp:// driver reaches."""
+
+    async def packets() -> AsyncIterator[bytes]:
+        while True:
+            try:
+                yield await peer.recv()
+            except ConnectionError:
+                return
+
+    await serve(app, packets(), peer.send, **kwargs)

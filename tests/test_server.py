@@ -1,0 +1,107 @@
+"""The whole OCU over real loopback sockets: a deck streaming CPX over TCP, the
+drone's C behind cflib's udp:// driver, the pipeline and mission control."""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+
+import numpy as np
+import pytest
+
+from ocu.cpx import FrameFormat, encode_frame
+from ocu.crtp_udp import CrtpUdpPeer
+from ocu.deck import FrameStreamer
+from ocu.detector import BoxDetection, FakeDetector
+from ocu.firmware import State, StateMachine
+from ocu.mission import MissionTimeouts
+from ocu.onboard import LagAirframe, OnboardApp, serve_udp
+from ocu.server import DroneSpec, fly, parse_host_port, parse_waypoints
+from ocu.telemetry import RunLog, load_jsonl
+
+pytestmark = [pytest.mark.integration, pytest.mark.timeout(90)]
+
+TIMEOUTS = MissionTimeouts(confirm=3.0, plan=3.0, takeoff=8.0, flight=20.0, landing=10.0)
+
+
+def gray_frames(n: int = 4) -> list[bytes]:
+    rng = np.random.default_rng(1)
+    return [
+        encode_frame(rng.integers(0, 255, (244, 324), dtype=np.uint8), 324, 244, FrameFormat.RAW)
+        for _ in range(n)
+    ]
+
+
+@contextlib.asynccontextmanager
+async def simulated_drone():
+    peer = CrtpUdpPeer()
+    await peer.start("127.0.0.1", 0)
+    app = OnboardApp(StateMachine(), LagAirframe())
+    task = asyncio.get_running_loop().create_task(serve_udp(app, peer))
+    try:
+        yield app, peer
+    finally:
+        task.cancel()
+        with contextlib.suppress(asyncio.CancelledError):
+            await task
+        peer.close()
+        await peer.wait_closed()
+
+
+async def test_flies_a_mission_over_real_sockets(tmp_path):
+    async with simulated_drone() as (app, peer), FrameStreamer(gray_frames(), fps=8.0) as deck:
+        host, port = deck.address
+        with RunLog(tmp_path / "run") as runlog:
+            report = await fly(
+                [DroneSpec(host, port, peer.uri)],
+                FakeDetector([]),
+                [(0.5, 0.0)],
+                runlog=runlog,
+                timeouts=TIMEOUTS,
+            )
+    assert report.completed, report.drones[0].result
+    assert app.sm.state == State.GROUND
+    stats = report.drones[0].pipeline
+    assert stats.processed > 5 and stats.sent == stats.processed
+    frames = load_jsonl(tmp_path / "run" / "frames.jsonl")
+    sent = [f for f in frames if f["sent"] is not None]
+    assert len(sent) == stats.sent
+    assert all(f["arrival"] <= f["infer_start"] <= f["infer_done"] <= f["sent"] for f in sent)
+    assert load_jsonl(tmp_path / "run" / "pose.jsonl")  # the 100 Hz pose came back
+    events = [e["message"] for e in load_jsonl(tmp_path / "run" / "events.jsonl")]
+    assert "takeoff" in events and "final_reached" in events and "landed" in events
+
+
+async def test_the_best_box_reaches_the_drones_planner():
+    box = BoxDetection(class_id=2, score=0.9, xm=40.0, ym=30.0, xM=280.0, yM=200.0)
+    weak = BoxDetection(class_id=0, score=0.4, xm=0.0, ym=0.0, xM=10.0, yM=10.0)
+    risks: list[float] = []
+    async with simulated_drone() as (app, peer), FrameStreamer(gray_frames(), fps=8.0) as deck:
+        host, port = deck.address
+        flight = asyncio.get_running_loop().create_task(
+            fly(
+                [DroneSpec(host, port, peer.uri)],
+                FakeDetector([weak, box]),
+                [(0.6, 0.0)],
+                timeouts=TIMEOUTS,
+            )
+        )
+        while not flight.done():
+            await asyncio.sleep(0.05)
+            if app.sm.state == State.READY:
+                risks.append(app.last.plan.risk)
+        report = flight.result()
+    assert report.drones[0].pipeline.obstacles_sent > 0
+    assert max(risks) > 0.5  # the wide box, not the weak one, was planned on
+
+
+def test_parse_waypoints_and_addresses():
+    assert parse_waypoints("4,0; 4, 2") == [(4.0, 0.0), (4.0, 2.0)]
+    with pytest.raises(ValueError, match="x,y"):
+        parse_waypoints("4;0")
+    with pytest.raises(ValueError):
+        parse_waypoints(" ")
+    assert parse_host_port("192.168.4.1:5000") == ("192.168.4.1", 5000)
+    assert parse_host_port("aideck-1234") == ("aideck-1234", 5000)
+    with pytest.raises(ValueError):
+        parse_host_port("host:99999")
