@@ -15,6 +15,7 @@ import logging
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
+from typing import Generic, TypeVar
 
 import numpy as np
 
@@ -25,6 +26,8 @@ from ocu.radio import LinkError, RadioLink
 from ocu.telemetry import EventKind, FrameRecord, RunLog, SentDetection
 
 log = logging.getLogger(__name__)
+
+T = TypeVar("T")
 
 #: Algorithm 1's threshold: a detection counts above this score.
 SCORE_THRESHOLD = 0.5
@@ -42,20 +45,20 @@ class PipelineStats:
     obstacles_sent: int = 0
 
 
-class LatestSlot:
-    """A one-frame mailbox: put() replaces what waits, get() takes the newest."""
+class LatestSlot(Generic[T]):
+    """A one-item mailbox: put() replaces what waits, get() takes the newest."""
 
     def __init__(self) -> None:
-        self._item: Frame | None = None
+        self._item: T | None = None
         self._event = asyncio.Event()
 
-    def put(self, item: Frame) -> Frame | None:
-        """Stores item; returns the frame it replaced (now dropped), if any."""
+    def put(self, item: T) -> T | None:
+        """Stores item; returns the item it replaced (now dropped), if any."""
         replaced, self._item = self._item, item
         self._event.set()
         return replaced
 
-    async def get(self) -> Frame:
+    async def get(self) -> T:
         while self._item is None:
             self._event.clear()
             await self._event.wait()
@@ -107,29 +110,34 @@ class DronePipeline:
         self.capture_time = capture_time
         self.clock = clock
         self.stats = PipelineStats()
-        self._slot = LatestSlot()
+        self._slot: LatestSlot[tuple[Frame, float]] = LatestSlot()
         self._frame_seq = 0  # across reconnections, unlike Frame.seq
 
     def submit(self, frame: Frame) -> None:
         """Called for each arriving frame (e.g. a DeckClient's on_frame)."""
         self.stats.received += 1
-        replaced = self._slot.put(frame)
+        replaced = self._slot.put((frame, self.clock()))
         if replaced is not None:
             self.stats.dropped_stale += 1
             if self.runlog:
+                old, delivered = replaced
                 self.runlog.frame(
-                    FrameRecord(self.drone_id, replaced.seq, replaced.arrival, dropped=True)
+                    FrameRecord(
+                        self.drone_id, old.seq, old.arrival, delivered=delivered, dropped=True
+                    )
                 )
 
     async def run(self) -> None:
         """Processes frames until cancelled; errors are counted, never fatal."""
         loop = asyncio.get_running_loop()
         while True:
-            frame = await self._slot.get()
-            await self._process(loop, frame)
+            frame, delivered = await self._slot.get()
+            await self._process(loop, frame, delivered)
 
-    async def _process(self, loop: asyncio.AbstractEventLoop, frame: Frame) -> None:
-        record = FrameRecord(self.drone_id, frame.seq, frame.arrival)
+    async def _process(
+        self, loop: asyncio.AbstractEventLoop, frame: Frame, delivered: float
+    ) -> None:
+        record = FrameRecord(self.drone_id, frame.seq, frame.arrival, delivered=delivered)
         if self.capture_time is not None:
             record.capture = self.capture_time(frame)
         try:

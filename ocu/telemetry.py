@@ -94,6 +94,9 @@ class FrameRecord:
     seq: int  # the frame's sequence number in its stream
     arrival: float  # the frame's last byte arrived
     capture: float | None = None  # the camera captured it (None: unknown)
+    # The parser released it: after arrival by the wait for the next packet,
+    # which confirms the frame's end (see ocu.cpx.CPXParser's confirm_frames).
+    delivered: float | None = None
     decoded: float | None = None  # image decoded (JPEG / Bayer) into greyscale
     infer_start: float | None = None
     infer_done: float | None = None
@@ -174,14 +177,15 @@ class RunSummary:
     fps_processed: float
     arrival_to_send: LatencyStats  # server overhead + inference
     inference: LatencyStats
-    decode: LatencyStats  # arrival -> decoded
+    decode: LatencyStats  # delivered (else arrival) -> decoded
+    confirm_wait: LatencyStats  # arrival -> delivered: the frame's end confirmed
     capture_to_send: LatencyStats  # only frames whose capture time is known
 
     @classmethod
     def from_dict(cls, d: Mapping[str, Any]) -> RunSummary:
         """The summary back from summary.json."""
         values = dict(d)
-        for key in ("arrival_to_send", "inference", "decode", "capture_to_send"):
+        for key in ("arrival_to_send", "inference", "decode", "confirm_wait", "capture_to_send"):
             values[key] = LatencyStats(**values[key])
         return cls(**values)
 
@@ -255,7 +259,14 @@ def summarize_frames(frames: Iterable[FrameRecord]) -> RunSummary:
         fps_processed=fps_processed,
         arrival_to_send=latency_stats(_spans(frames, lambda f: f.arrival, lambda f: f.sent)),
         inference=latency_stats(_spans(frames, lambda f: f.infer_start, lambda f: f.infer_done)),
-        decode=latency_stats(_spans(frames, lambda f: f.arrival, lambda f: f.decoded)),
+        decode=latency_stats(
+            _spans(
+                frames,
+                lambda f: f.delivered if f.delivered is not None else f.arrival,
+                lambda f: f.decoded,
+            )
+        ),
+        confirm_wait=latency_stats(_spans(frames, lambda f: f.arrival, lambda f: f.delivered)),
         capture_to_send=latency_stats(_spans(frames, lambda f: f.capture, lambda f: f.sent)),
     )
 
@@ -279,6 +290,7 @@ def format_summary(summary: RunSummary) -> str:
         ("arrival->send", s.arrival_to_send),
         ("inference", s.inference),
         ("decode", s.decode),
+        ("end confirmed", s.confirm_wait),
         ("capture->send", s.capture_to_send),
     ]
     for label, st in rows:

@@ -51,7 +51,7 @@ async def running(pipeline: DronePipeline):
 
 
 async def test_latest_slot_keeps_only_the_newest():
-    slot = LatestSlot()
+    slot: LatestSlot[Frame] = LatestSlot()
     assert slot.put(frame(1)) is None
     replaced = slot.put(frame(2))
     assert replaced is not None and replaced.seq == 1

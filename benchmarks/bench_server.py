@@ -1,0 +1,158 @@
+"""Offloading-server benchmarks (figures, no assertions).
+
+1. Server overhead per frame, excluding inference: frames from a fake deck on
+   loopback TCP through the CPX parser, the pipeline and the radio link, with
+   an instant detector; overhead = (sent - arrival) - inference.
+2. One process serving 8 simulated decks at 8 frames/s each with a fast fake
+   detector (2 ms): frames processed per deck, drops, and the age of each
+   frame when inference took it (a stale frame would be older than a frame
+   period).
+
+Run: .venv/bin/python benchmarks/bench_server.py [--seconds 10] [--runs 3]
+"""
+
+from __future__ import annotations
+
+import argparse
+import asyncio
+import contextlib
+import os
+import platform
+import statistics
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+from ocu.cpx import FrameFormat, encode_frame
+from ocu.deck import DeckClient, FrameStreamer
+from ocu.detector import FakeDetector
+from ocu.pipeline import DronePipeline
+from ocu.radio import MemoryLink
+from ocu.telemetry import RunLog, load_jsonl
+
+
+def machine() -> str:
+    model = platform.processor() or platform.machine()
+    with contextlib.suppress(OSError):
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                model = line.split(":", 1)[1].strip()
+                break
+    return (
+        f"{model}, {os.cpu_count()} CPUs, Python {platform.python_version()}, "
+        f"{platform.system()} {platform.release()}"
+    )
+
+
+def raw_frames(n: int = 8) -> list[bytes]:
+    rng = np.random.default_rng(0)
+    return [
+        encode_frame(rng.integers(0, 255, (244, 324), dtype=np.uint8), 324, 244, FrameFormat.RAW)
+        for _ in range(n)
+    ]
+
+
+async def serve_decks(n_decks: int, fps: float, seconds: float, delay_s: float, folder: Path):
+    frames = raw_frames()
+    streamers = [FrameStreamer(frames, fps=fps) for _ in range(n_decks)]
+    for s in streamers:
+        await s.start()
+    runlog = RunLog(folder)
+    pipelines, clients, tasks, links = [], [], [], []
+    for i, s in enumerate(streamers):
+        ocu, drone = MemoryLink.pair()
+        await ocu.open()
+        await drone.open()
+        links += [ocu, drone]
+        p = DronePipeline(FakeDetector([], delay_s=delay_s), ocu, runlog=runlog, drone_id=i)
+        c = DeckClient(*s.address, on_frame=p.submit)
+        c.start()
+        pipelines.append(p)
+        clients.append(c)
+        tasks.append(asyncio.get_running_loop().create_task(p.run()))
+    await asyncio.sleep(seconds)
+    for t in tasks:
+        t.cancel()
+    for c in clients:
+        await c.close()
+    for s in streamers:
+        await s.close()
+    for link in links:
+        await link.close()
+    runlog.close()
+    return pipelines, load_jsonl(folder / "frames.jsonl")
+
+
+def overhead_ms(records) -> list[float]:
+    """From the parser's release of a frame to its DETECTION on the radio,
+    less inference: what the server itself costs."""
+    return [
+        ((r["sent"] - r["delivered"]) - (r["infer_done"] - r["infer_start"])) * 1000
+        for r in records
+        if r["sent"] is not None
+    ]
+
+
+def confirm_wait_ms(records) -> list[float]:
+    return [(r["delivered"] - r["arrival"]) * 1000 for r in records if r["sent"] is not None]
+
+
+def pct(values: list[float], q: float) -> float:
+    return float(np.percentile(values, q)) if values else float("nan")
+
+
+def main() -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--seconds", type=float, default=10.0)
+    parser.add_argument("--runs", type=int, default=3)
+    args = parser.parse_args()
+    print(f"machine: {machine()}")
+
+    p50s, p99s, maxes, waits = [], [], [], []
+    for _ in range(args.runs):
+        with tempfile.TemporaryDirectory() as tmp:
+            _, recs = asyncio.run(serve_decks(1, 30.0, args.seconds, 0.0, Path(tmp)))
+        ov = overhead_ms(recs)
+        p50s.append(pct(ov, 50))
+        p99s.append(pct(ov, 99))
+        maxes.append(max(ov))
+        waits.append(pct(confirm_wait_ms(recs), 50))
+    print(
+        f"server overhead per frame, excluding inference (1 deck, 30 fps RAW, {args.runs} runs "
+        f"of {args.seconds:.0f} s, {len(ov)} frames in the last): median of runs p50 "
+        f"{statistics.median(p50s):.3f} ms, p99 {statistics.median(p99s):.3f} ms, "
+        f"max {statistics.median(maxes):.3f} ms; plus the wait for the next packet that "
+        f"confirms a frame's end, p50 {statistics.median(waits):.1f} ms at 30 fps"
+    )
+
+    rows = []
+    for _ in range(args.runs):
+        with tempfile.TemporaryDirectory() as tmp:
+            t0 = time.perf_counter()
+            pipelines, recs = asyncio.run(serve_decks(8, 8.0, args.seconds, 0.002, Path(tmp)))
+            wall = time.perf_counter() - t0
+        done = [r for r in recs if r["sent"] is not None]
+        ages = [(r["infer_start"] - r["delivered"]) * 1000 for r in done]
+        fps = [p.stats.processed / args.seconds for p in pipelines]
+        dropped = sum(p.stats.dropped_stale for p in pipelines)
+        rows.append(
+            (min(fps), statistics.median(fps), dropped, max(ages), pct(overhead_ms(done), 99), wall)
+        )
+    best = min(rows, key=lambda r: r[0])
+    print(
+        "8 decks x 8 fps RAW, fake detector 2 ms, one process: "
+        f"per-deck processed fps min {statistics.median(r[0] for r in rows):.2f} "
+        f"median {statistics.median(r[1] for r in rows):.2f}; stale drops "
+        f"{statistics.median(r[2] for r in rows):.0f}; oldest frame at inference "
+        f"{statistics.median(r[3] for r in rows):.2f} ms (a frame period is 125 ms); "
+        f"overhead p99 {statistics.median(r[4] for r in rows):.3f} ms "
+        f"(median of {args.runs} runs; worst run min fps {best[0]:.2f})"
+    )
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
