@@ -1,0 +1,858 @@
+"""Sans-I/O codec for CPX over TCP, the AI-deck's packet stream, and its image protocol.
+
+Bytes go in (:meth:`CPXParser.receive_data`, :meth:`CPXParser.receive_eof`), events
+come out (:meth:`CPXParser.events`). Nothing here touches a socket or an event loop,
+so the asyncio shell (:mod:`ocu.deck`), the simulator and the tests share one parser.
+
+Wire format (see ``docs/cpx.md``)::
+
+    uint16 length (LE, counts routing header + data) | routing header (2 B) | data
+
+Routing header byte 0: destination bits 0-2, source bits 3-5, lastPacket bit 6,
+bit 7 reserved; byte 1: function bits 0-5, version bits 6-7.
+
+The image stream (function APP, GAP8 -> WIFI_HOST) is an image-header packet of 11 data
+bytes (``'<BHHBBI'``: magic 0xBC, width, height, depth, type, size) followed by data
+chunks until ``size`` bytes have arrived. ``lastPacket`` is 1 on every packet of the real
+deck, so only ``size`` delimits frames.
+
+Errors: the peer's garbage never raises; it is counted in :class:`CPXStats` and the
+parser resynchronises. Misuse of the API by the caller raises :class:`CPXLocalError`;
+the explicit one-packet decoder :meth:`CPXPacket.parse` raises :class:`CPXFormatError`.
+"""
+
+from __future__ import annotations
+
+import enum
+import struct
+import time
+from collections import deque
+from collections.abc import Callable, Iterator, Sequence
+from dataclasses import dataclass, field, fields
+
+import numpy as np
+
+__all__ = [
+    "IMAGE_HEADER_MAGIC",
+    "MAX_DATA_SIZE",
+    "MAX_DIMENSION",
+    "MAX_FRAME_SIZE",
+    "MAX_PACKET_LENGTH",
+    "CPXError",
+    "CPXFormatError",
+    "CPXFunction",
+    "CPXLocalError",
+    "CPXPacket",
+    "CPXParser",
+    "CPXStats",
+    "CPXTarget",
+    "EndOfStream",
+    "Event",
+    "Frame",
+    "FrameDecodeError",
+    "FrameDropped",
+    "FrameFormat",
+    "FrameReceived",
+    "ImageHeader",
+    "PacketReceived",
+    "encode_frame",
+    "encode_image_header",
+    "encode_packet",
+    "max_jpeg_size",
+]
+
+# --------------------------------------------------------------------------- limits
+
+#: Bytes of the little-endian length prefix in front of every packet on TCP.
+LENGTH_PREFIX_SIZE = 2
+#: Bytes of the routing header, counted in ``length``.
+ROUTING_HEADER_SIZE = 2
+#: The ESP32 firmware's Wi-Fi MTU (routing header + data). The deck never sends a longer
+#: packet, so any larger ``length`` on the wire is garbage, not a big packet.
+MAX_PACKET_LENGTH = 1022
+#: A packet always carries its routing header; a zero-data packet is legal.
+MIN_PACKET_LENGTH = ROUTING_HEADER_SIZE
+#: At most 1020 data bytes per packet (MTU minus the routing header).
+MAX_DATA_SIZE = MAX_PACKET_LENGTH - ROUTING_HEADER_SIZE
+
+#: First byte of the image header, Bitcraze's wifi-img-streamer constant.
+IMAGE_HEADER_MAGIC = 0xBC
+_IMAGE_HEADER = struct.Struct("<BHHBBI")
+#: 11 data bytes; the header packet therefore has length 13 (``0D 00``).
+IMAGE_HEADER_SIZE = _IMAGE_HEADER.size
+IMAGE_HEADER_PACKET_LENGTH = ROUTING_HEADER_SIZE + IMAGE_HEADER_SIZE
+#: Largest accepted width or height. The AI-deck's HM01B0 gives 324 x 324 at most and
+#: the GAP8 cannot hold much more in RAM; 2048 leaves room for other camera modules
+#: while still rejecting headers made of random bytes (a uint16 reaches 65535).
+MAX_DIMENSION = 2048
+#: Largest accepted bytes per pixel: 1 (mono or Bayer) up to 4 (RGBA-like output).
+MAX_DEPTH = 4
+#: Largest accepted frame ``size``: the AI-deck's external HyperRAM is 8 MiB, so the GAP8
+#: cannot produce a larger frame. It also bounds what the parser buffers per frame.
+MAX_FRAME_SIZE = 8 * 1024 * 1024
+#: JPEG bound as a multiple of the raw size: baseline JPEG of pure noise at quality 100
+#: measures about 1.63 x the raw size for 8-bit greyscale (0.69 x for BGR), so 2 x never
+#: rejects a real frame while still bounding a corrupt ``size`` field.
+JPEG_EXPANSION_LIMIT = 2
+#: Plus room for JPEG markers, quantisation and Huffman tables (~600 B in practice).
+JPEG_OVERHEAD_LIMIT = 4096
+#: Header packets checked in a row before resynchronising on a packet that is not an
+#: image header: random bytes pass one routing/length check with odds of about 1e-5,
+#: three in a chain essentially never.
+RESYNC_CHAIN_PACKETS = 3
+
+
+def max_jpeg_size(width: int, height: int, depth: int) -> int:
+    """Largest plausible ``size`` of a JPEG frame of these dimensions (see the limits)."""
+    return min(MAX_FRAME_SIZE, JPEG_EXPANSION_LIMIT * width * height * depth + JPEG_OVERHEAD_LIMIT)
+
+
+# --------------------------------------------------------------------------- errors
+
+
+class CPXError(Exception):
+    """Base class of this module's errors."""
+
+
+class CPXLocalError(CPXError):
+    """We misused the API (e.g. fed data after EOF, or asked to encode an impossible
+    packet). Never raised because of what the peer sent."""
+
+
+class CPXFormatError(CPXError, ValueError):
+    """Bytes handed to an explicit decoder (:meth:`CPXPacket.parse`) are not a valid
+    packet. The streaming parser never raises this: it counts and resynchronises."""
+
+
+class FrameDecodeError(CPXError, ValueError):
+    """A frame's bytes cannot be turned into pixels (bad JPEG, unsupported depth)."""
+
+
+# --------------------------------------------------------------------------- enums
+
+
+class CPXTarget(enum.IntEnum):
+    """Routing targets (3-bit fields of routing byte 0)."""
+
+    STM32 = 1  #: the Crazyflie's main MCU
+    ESP32 = 2  #: the AI-deck's Wi-Fi MCU (NINA module)
+    WIFI_HOST = 3  #: the laptop over TCP (cflib calls it HOST)
+    GAP8 = 4  #: the AI-deck's vision processor
+
+
+class CPXFunction(enum.IntEnum):
+    """Functions (6-bit field of routing byte 1)."""
+
+    SYSTEM = 1
+    CONSOLE = 2
+    CRTP = 3
+    WIFI_CTRL = 4
+    APP = 5  #: user applications; the image stream uses it
+    TEST = 14
+    BOOTLOADER = 15
+
+
+class FrameFormat(enum.IntEnum):
+    """The image header's ``type`` byte."""
+
+    RAW = 0
+    JPEG = 1
+
+
+CPX_VERSION = 0
+
+_TARGET_OK = tuple(v in CPXTarget._value2member_map_ for v in range(8))
+_FUNCTION_OK = tuple(v in CPXFunction._value2member_map_ for v in range(64))
+
+
+def _route_byte0(destination: int, source: int, last_packet: bool) -> int:
+    return (destination & 0x7) | ((source & 0x7) << 3) | (0x40 if last_packet else 0)
+
+
+def _route_byte1(function: int, version: int) -> int:
+    return (function & 0x3F) | ((version & 0x3) << 6)
+
+
+def _plausible_routing(r0: int, r1: int) -> bool:
+    """A routing header any real CPX peer could send: reserved bit clear, known source,
+    destination and function, version 0 (cflib itself rejects other versions)."""
+    return (
+        not (r0 & 0x80)
+        and _TARGET_OK[r0 & 0x7]
+        and _TARGET_OK[(r0 >> 3) & 0x7]
+        and _FUNCTION_OK[r1 & 0x3F]
+        and (r1 >> 6) == CPX_VERSION
+    )
+
+
+def _build_plausible_lut() -> np.ndarray:
+    lut = np.zeros((256, 256), dtype=bool)
+    for r0 in range(256):
+        for r1 in range(256):
+            lut[r0, r1] = _plausible_routing(r0, r1)
+    return lut
+
+
+#: (r0, r1) -> plausible, for the vectorised resync scan.
+_ROUTING_LUT = _build_plausible_lut()
+
+#: Routing bytes of the image stream: dest WIFI_HOST, src GAP8, lastPacket 1; APP, v0.
+IMAGE_ROUTE0 = _route_byte0(CPXTarget.WIFI_HOST, CPXTarget.GAP8, True)  # 0x63
+IMAGE_ROUTE1 = _route_byte1(CPXFunction.APP, CPX_VERSION)  # 0x05
+#: Routing byte 0 with lastPacket masked off: the flag does not matter for images.
+_IMAGE_ROUTE0_NOLAST = IMAGE_ROUTE0 & ~0x40
+
+
+# --------------------------------------------------------------------------- packets
+
+
+@dataclass(frozen=True, slots=True)
+class CPXPacket:
+    """One CPX packet: routing and data (at most :data:`MAX_DATA_SIZE` bytes)."""
+
+    destination: CPXTarget
+    source: CPXTarget
+    function: CPXFunction
+    data: bytes = b""
+    last_packet: bool = True
+    version: int = CPX_VERSION
+
+    def routing_header(self) -> bytes:
+        """The 2 routing bytes (what cflib's ``wireData`` starts with)."""
+        return bytes(
+            (
+                _route_byte0(self.destination, self.source, self.last_packet),
+                _route_byte1(self.function, self.version),
+            )
+        )
+
+    def serialize(self) -> bytes:
+        """Wire bytes on TCP: length prefix, routing header, data."""
+        if len(self.data) > MAX_DATA_SIZE:
+            raise CPXLocalError(f"{len(self.data)} data bytes exceed the {MAX_DATA_SIZE} MTU")
+        if not 0 <= self.version <= 3:
+            raise CPXLocalError(f"version {self.version} does not fit in 2 bits")
+        length = ROUTING_HEADER_SIZE + len(self.data)
+        return length.to_bytes(2, "little") + self.routing_header() + bytes(self.data)
+
+    @classmethod
+    def from_routed(cls, routed: bytes | bytearray | memoryview) -> CPXPacket:
+        """Decode routing header + data (no length prefix), as cflib's ``wireData``."""
+        if len(routed) < ROUTING_HEADER_SIZE:
+            raise CPXFormatError("packet shorter than its routing header")
+        if len(routed) > MAX_PACKET_LENGTH:
+            raise CPXFormatError(f"packet of {len(routed)} bytes exceeds the MTU")
+        r0, r1 = routed[0], routed[1]
+        if not _plausible_routing(r0, r1):
+            raise CPXFormatError(f"invalid routing header {r0:02x} {r1:02x}")
+        return cls(
+            destination=CPXTarget(r0 & 0x7),
+            source=CPXTarget((r0 >> 3) & 0x7),
+            function=CPXFunction(r1 & 0x3F),
+            data=bytes(routed[ROUTING_HEADER_SIZE:]),
+            last_packet=bool(r0 & 0x40),
+            version=r1 >> 6,
+        )
+
+    @classmethod
+    def parse(cls, wire: bytes | bytearray | memoryview) -> CPXPacket:
+        """Decode exactly one packet with its length prefix; the inverse of serialize."""
+        if len(wire) < LENGTH_PREFIX_SIZE:
+            raise CPXFormatError("no length prefix")
+        length = wire[0] | (wire[1] << 8)
+        if not MIN_PACKET_LENGTH <= length <= MAX_PACKET_LENGTH:
+            raise CPXFormatError(f"length {length} outside {MIN_PACKET_LENGTH}..MTU")
+        if len(wire) != LENGTH_PREFIX_SIZE + length:
+            raise CPXFormatError(f"length field says {length}, got {len(wire) - 2} bytes")
+        return cls.from_routed(wire[LENGTH_PREFIX_SIZE:])
+
+
+def encode_packet(
+    destination: CPXTarget,
+    source: CPXTarget,
+    function: CPXFunction,
+    data: bytes | bytearray | memoryview = b"",
+    *,
+    last_packet: bool = True,
+    version: int = CPX_VERSION,
+) -> bytes:
+    """Wire bytes of one packet (length prefix included)."""
+    return CPXPacket(destination, source, function, bytes(data), last_packet, version).serialize()
+
+
+# --------------------------------------------------------------------------- images
+
+
+@dataclass(frozen=True, slots=True)
+class ImageHeader:
+    """The image stream's header packet payload (``'<BHHBBI'``)."""
+
+    width: int
+    height: int
+    depth: int
+    fmt: FrameFormat
+    size: int
+
+    def serialize(self) -> bytes:
+        """The 11 data bytes."""
+        return _IMAGE_HEADER.pack(
+            IMAGE_HEADER_MAGIC, self.width, self.height, self.depth, int(self.fmt), self.size
+        )
+
+    @classmethod
+    def parse(cls, data: bytes | bytearray | memoryview) -> ImageHeader | None:
+        """The header if ``data`` is a valid, plausible image header, else None.
+
+        Every field is checked, so a header is also the anchor the parser resyncs on.
+        """
+        if len(data) != IMAGE_HEADER_SIZE:
+            return None
+        magic, width, height, depth, fmt, size = _IMAGE_HEADER.unpack(data)
+        if magic != IMAGE_HEADER_MAGIC:
+            return None
+        if not (1 <= width <= MAX_DIMENSION and 1 <= height <= MAX_DIMENSION):
+            return None
+        if not 1 <= depth <= MAX_DEPTH:
+            return None
+        raw_size = width * height * depth
+        if fmt == FrameFormat.RAW:
+            if size != raw_size or size > MAX_FRAME_SIZE:
+                return None
+        elif fmt == FrameFormat.JPEG:
+            if not 1 <= size <= max_jpeg_size(width, height, depth):
+                return None
+        else:
+            return None
+        return cls(width, height, depth, FrameFormat(fmt), size)
+
+
+def encode_image_header(
+    width: int, height: int, fmt: FrameFormat, size: int, depth: int = 1
+) -> bytes:
+    """Wire bytes of the image-header packet exactly as the GAP8 sends it."""
+    header = ImageHeader(width, height, depth, FrameFormat(fmt), size)
+    if ImageHeader.parse(header.serialize()) is None:
+        raise CPXLocalError(f"implausible image header {header}")
+    return encode_packet(CPXTarget.WIFI_HOST, CPXTarget.GAP8, CPXFunction.APP, header.serialize())
+
+
+def _chunk_packets(segment: bytes, chunk_size: int, out: list[bytes]) -> None:
+    prefix_route = bytes((IMAGE_ROUTE0, IMAGE_ROUTE1))
+    mv = memoryview(segment)
+    for start in range(0, len(segment), chunk_size):
+        chunk = mv[start : start + chunk_size]
+        out.append((len(chunk) + 2).to_bytes(2, "little") + prefix_route + chunk)
+
+
+def encode_frame(
+    payload: bytes | bytearray | memoryview | np.ndarray | Sequence[bytes],
+    width: int,
+    height: int,
+    fmt: FrameFormat = FrameFormat.RAW,
+    depth: int = 1,
+    *,
+    chunk_size: int = MAX_DATA_SIZE,
+) -> bytes:
+    """Wire bytes of one frame as Bitcraze's wifi-img-streamer sends it.
+
+    An image-header packet (length 13, routing ``63 05``), then the payload in chunks of
+    ``chunk_size`` (1020 on the deck) with the same routing header. ``payload`` is the
+    frame's bytes, a uint8 array (RAW, shape (H, W) or (H, W, depth)), or for JPEG a
+    sequence of segments (header, data, footer) each chunked on its own, like the deck.
+    """
+    if not 1 <= chunk_size <= MAX_DATA_SIZE:
+        raise CPXLocalError(f"chunk_size {chunk_size} outside 1..{MAX_DATA_SIZE}")
+    fmt = FrameFormat(fmt)
+    if isinstance(payload, np.ndarray):
+        if payload.dtype != np.uint8:
+            raise CPXLocalError(f"pixels must be uint8, not {payload.dtype}")
+        shapes = {(height, width, depth)} | ({(height, width)} if depth == 1 else set())
+        if fmt == FrameFormat.RAW and payload.shape not in shapes:
+            raise CPXLocalError(f"pixel shape {payload.shape} does not match {width}x{height}")
+        segments = [np.ascontiguousarray(payload).tobytes()]
+    elif isinstance(payload, (bytes, bytearray, memoryview)):
+        segments = [bytes(payload)]
+    else:
+        segments = [bytes(s) for s in payload]
+    size = sum(len(s) for s in segments)
+    out = [encode_image_header(width, height, fmt, size, depth)]
+    for segment in segments:
+        _chunk_packets(segment, chunk_size, out)
+    return b"".join(out)
+
+
+@dataclass(frozen=True, slots=True, eq=False)
+class Frame:
+    """One image from the stream; ``data`` is exactly what the deck sent.
+
+    Compared by identity: two frames with equal bytes are still two arrivals.
+    """
+
+    width: int
+    height: int
+    depth: int
+    fmt: FrameFormat
+    data: bytes = field(repr=False)  # kept out of repr: up to MAX_FRAME_SIZE peer bytes
+    #: Index of this frame's image header in its stream (0-based, counting headers of
+    #: dropped frames too, so a gap in ``seq`` shows a loss).
+    seq: int
+    #: Parser clock (default time.monotonic(), s) when the frame's last byte arrived.
+    arrival: float
+    #: Parser clock (s) when the first byte of its header packet arrived.
+    first_byte_time: float
+    #: The sensor is a colour module whose RAW output is a Bayer BG mosaic. The deck's
+    #: header cannot say so; it is the user's setting, copied from the parser.
+    bayer: bool = False
+
+    def _raw_array(self) -> np.ndarray:
+        arr = np.frombuffer(self.data, dtype=np.uint8)
+        if self.depth == 1:
+            return arr.reshape(self.height, self.width)
+        return arr.reshape(self.height, self.width, self.depth)
+
+    def _decode_jpeg(self, flags: int) -> np.ndarray:
+        import cv2
+
+        img = cv2.imdecode(np.frombuffer(self.data, dtype=np.uint8), flags)
+        if img is None:
+            raise FrameDecodeError(f"frame {self.seq}: {len(self.data)} bytes are no valid JPEG")
+        return img
+
+    def to_gray(self) -> np.ndarray:
+        """Pixels as an (H, W) uint8 array (H, W from the header, never assumed)."""
+        import cv2
+
+        if self.fmt == FrameFormat.JPEG:
+            return self._decode_jpeg(cv2.IMREAD_GRAYSCALE)
+        if self.depth == 1:
+            if self.bayer:
+                return cv2.cvtColor(self.to_bgr(), cv2.COLOR_BGR2GRAY)
+            return self._raw_array()
+        if self.depth == 3:
+            return cv2.cvtColor(self._raw_array(), cv2.COLOR_BGR2GRAY)
+        if self.depth == 4:
+            return cv2.cvtColor(self._raw_array(), cv2.COLOR_BGRA2GRAY)
+        raise FrameDecodeError(f"frame {self.seq}: RAW depth {self.depth} has no known layout")
+
+    def to_bgr(self) -> np.ndarray:
+        """Pixels as an (H, W, 3) uint8 BGR array; Bayer RAW is demosaiced (BG pattern,
+        as Bitcraze's viewer does), mono RAW is replicated."""
+        import cv2
+
+        if self.fmt == FrameFormat.JPEG:
+            return self._decode_jpeg(cv2.IMREAD_COLOR)
+        if self.depth == 1:
+            code = cv2.COLOR_BayerBG2BGR if self.bayer else cv2.COLOR_GRAY2BGR
+            return cv2.cvtColor(self._raw_array(), code)
+        if self.depth == 3:
+            return self._raw_array().copy()
+        if self.depth == 4:
+            return cv2.cvtColor(self._raw_array(), cv2.COLOR_BGRA2BGR)
+        raise FrameDecodeError(f"frame {self.seq}: RAW depth {self.depth} has no known layout")
+
+
+# --------------------------------------------------------------------------- events
+
+
+@dataclass(frozen=True, slots=True)
+class PacketReceived:
+    """A packet that is not part of the image stream (e.g. CRTP, console, WIFI_CTRL)."""
+
+    packet: CPXPacket
+
+
+@dataclass(frozen=True, slots=True)
+class FrameReceived:
+    """A complete frame, checked against its header and its neighbours."""
+
+    frame: Frame
+
+
+class DropReason(enum.Enum):
+    """Why a frame in assembly was given up."""
+
+    CORRUPT = "corrupt"  #: stream lost sync or chunks did not add up to ``size``
+    TRUNCATED = "truncated"  #: the stream ended before the frame did
+
+
+@dataclass(frozen=True, slots=True)
+class FrameDropped:
+    """A frame whose header arrived but that will never be delivered."""
+
+    seq: int
+    reason: DropReason
+
+
+@dataclass(frozen=True, slots=True)
+class EndOfStream:
+    """The peer closed the stream; emitted once after :meth:`CPXParser.receive_eof`."""
+
+
+Event = PacketReceived | FrameReceived | FrameDropped | EndOfStream
+
+
+@dataclass(slots=True)
+class CPXStats:
+    """Counters of one parser (or, summed with ``+=``, of many connections)."""
+
+    bytes: int = 0  #: bytes fed in
+    packets: int = 0  #: well-formed packets (any function)
+    frames: int = 0  #: frames delivered
+    frames_dropped_corrupt: int = 0  #: headers whose frame was corrupt or unconfirmed
+    frames_dropped_truncated: int = 0  #: frames cut by the end of the stream
+    frames_suspect: int = 0  #: delivered unconfirmed, then the next header was bad
+    resyncs: int = 0  #: times packet sync was lost and searched for again
+    garbage_bytes: int = 0  #: bytes skipped while out of sync (re-scanned ones again)
+    invalid_headers: int = 0  #: length/routing checks failed at a packet boundary
+    invalid_image_headers: int = 0  #: 13-byte 0xBC packets with impossible fields
+    orphan_chunks: int = 0  #: image-stream packets outside any frame (joined mid-frame)
+    foreign_packets: int = 0  #: non-image packets (delivered as PacketReceived)
+
+    def __iadd__(self, other: CPXStats) -> CPXStats:
+        for f in fields(self):
+            setattr(self, f.name, getattr(self, f.name) + getattr(other, f.name))
+        return self
+
+    def copy(self) -> CPXStats:
+        return CPXStats(**{f.name: getattr(self, f.name) for f in fields(self)})
+
+
+# --------------------------------------------------------------------------- parser
+
+
+@dataclass(slots=True)
+class _Assembly:
+    """The frame being put together: its header and a preallocated buffer."""
+
+    header: ImageHeader
+    seq: int
+    first_byte_time: float
+    buf: bytearray
+    filled: int = 0
+
+
+class CPXParser:
+    """Incremental CPX-over-TCP parser: bytes in, :data:`Event` objects out.
+
+    ``confirm_frames`` (default True) holds a completed frame until the 4 bytes after it
+    (the next packet's length and routing) pass the header checks, or the stream ends
+    cleanly right after it. Without that, bytes inserted into or lost from the final
+    chunk would go unnoticed and a corrupt frame would be delivered. The price: on the
+    stock streamer the next packet is the next frame's header, one capture (~60 ms)
+    later; ``Frame.arrival`` still records when the last byte came. With
+    ``confirm_frames=False`` frames are released at once and such late-detected damage
+    is counted in ``stats.frames_suspect``.
+
+    Packets that are not the image stream (anything but GAP8 -> WIFI_HOST APP) come out
+    as :class:`PacketReceived`. The ESP32 legitimately interleaves them with image
+    chunks (e.g. CRTP tunnelled over the same TCP link), so by default they do not
+    disturb a frame; ``foreign_aborts_frame=True`` treats them as corruption instead.
+    """
+
+    def __init__(
+        self,
+        *,
+        bayer: bool = False,
+        confirm_frames: bool = True,
+        foreign_aborts_frame: bool = False,
+        clock: Callable[[], float] = time.monotonic,
+    ) -> None:
+        self.bayer = bayer
+        self.confirm_frames = confirm_frames
+        self.foreign_aborts_frame = foreign_aborts_frame
+        self._clock = clock
+        self.stats = CPXStats()
+        # _buf holds the last accepted packet (kept so that a resync can look back into
+        # it: a bogus but plausible header may have swallowed real packets) followed by
+        # unparsed bytes from offset _resume on.
+        self._buf = bytearray()
+        self._resume = 0
+        self._last_start = -1  # offset of the last accepted packet in _buf, -1: none
+        # When the first byte at _resume arrived (an incomplete packet started then).
+        self._resume_time = 0.0
+        self._events: deque[Event] = deque()
+        self._assembly: _Assembly | None = None
+        self._pending: Frame | None = None  # complete, awaiting confirmation
+        self._unconfirmed_released = False  # immediate mode: last frame not yet confirmed
+        self._synced = True  # a stream starts on a packet boundary
+        self._next_seq = 0
+        self._eof = False
+
+    # ---------------------------------------------------------------- public API
+
+    def receive_data(self, data: bytes | bytearray | memoryview) -> None:
+        """Feed bytes from the stream. Never raises on what the bytes contain."""
+        if self._eof:
+            raise CPXLocalError("receive_data() after receive_eof()")
+        if not data:
+            return
+        now = self._clock()
+        self.stats.bytes += len(data)
+        new_start = len(self._buf)
+        self._buf += data
+        self._process(now, new_start)
+
+    def receive_eof(self) -> None:
+        """The peer closed the stream. Drops a cut frame; releases a complete one only if
+        nothing follows it (trailing bytes mean its end may be corrupt)."""
+        if self._eof:
+            return
+        self._eof = True
+        unparsed = len(self._buf) - self._resume
+        clean = unparsed == 0 and self._synced
+        if self._pending is not None:
+            if clean:
+                self._release_pending()
+            else:
+                self._drop_pending()
+        if self._assembly is not None:
+            self._drop_assembly(DropReason.TRUNCATED)
+        if unparsed and self._synced:
+            # An incomplete packet at the end is lost bytes, not a resync.
+            self.stats.garbage_bytes += unparsed
+        self._buf.clear()
+        self._resume = 0
+        self._last_start = -1
+        self._events.append(EndOfStream())
+
+    def next_event(self) -> Event | None:
+        """The oldest pending event, or None when the parser needs more data."""
+        return self._events.popleft() if self._events else None
+
+    def events(self) -> Iterator[Event]:
+        """Drain the pending events."""
+        while self._events:
+            yield self._events.popleft()
+
+    @property
+    def buffered(self) -> int:
+        """Bytes held: the last packet (for look-back) plus an incomplete one, or while
+        resynchronising the chain of packets being checked; a few KiB at most."""
+        return len(self._buf)
+
+    @property
+    def in_frame(self) -> bool:
+        """A frame is being assembled (or waits for confirmation)."""
+        return self._assembly is not None or self._pending is not None
+
+    # ---------------------------------------------------------------- internals
+
+    def _process(self, now: float, new_start: int) -> None:
+        buf = self._buf
+        n = len(buf)
+        pos = self._resume
+        last = self._last_start
+        mv = memoryview(buf)
+        try:
+            while True:
+                if not self._synced:
+                    found = self._scan(mv, pos, n)
+                    if found < 0:
+                        # Keep the last 3 bytes (a header needs 4) or a candidate that
+                        # waits for more data; -found-1 is where to keep from.
+                        keep = -found - 1
+                        self.stats.garbage_bytes += keep - pos
+                        pos = keep
+                        break
+                    self.stats.garbage_bytes += found - pos
+                    pos = found
+                    self._synced = True
+                if n - pos < 4:
+                    break
+                length = buf[pos] | (buf[pos + 1] << 8)
+                r0 = buf[pos + 2]
+                r1 = buf[pos + 3]
+                if not (
+                    MIN_PACKET_LENGTH <= length <= MAX_PACKET_LENGTH and _plausible_routing(r0, r1)
+                ):
+                    self.stats.invalid_headers += 1
+                    self._lose_sync()
+                    # The previous packet may itself have been garbage that happened to
+                    # look plausible and swallowed real headers: search from inside it.
+                    if last >= 0:
+                        pos = last + 1
+                    else:
+                        pos += 1
+                        self.stats.garbage_bytes += 1
+                    last = -1
+                    continue
+                if self._pending is not None:
+                    self._release_pending()
+                self._unconfirmed_released = False
+                end = pos + LENGTH_PREFIX_SIZE + length
+                if end > n:
+                    break
+                started = now if pos >= new_start else self._resume_time
+                if not self._handle_packet(mv, pos + 4, end, r0, r1, now, started):
+                    self._lose_sync()
+                    pos += 1
+                    self.stats.garbage_bytes += 1
+                    last = -1
+                    continue
+                last = pos
+                pos = end
+        finally:
+            mv.release()
+        if pos >= new_start:
+            self._resume_time = now  # the incomplete rest arrived in this call
+        keep_from = min(pos, last) if last >= 0 else pos
+        if keep_from:
+            del buf[:keep_from]
+        self._resume = pos - keep_from
+        self._last_start = last - keep_from if last >= 0 else -1
+
+    def _scan(self, mv: memoryview, start: int, n: int) -> int:
+        """First offset >= start where packet sync can be resumed, or ``-(keep+1)`` where
+        ``keep`` is the offset from which bytes must be kept for more data.
+
+        Vectorised: numpy marks every offset whose 4 bytes pass the length and routing
+        checks; only those few candidates are examined in Python.
+        """
+        if n - start < 4:
+            return -(start + 1)
+        # A copy, so no numpy view pins the bytearray (it is resized afterwards). Only
+        # taken while out of sync, which a healthy stream never is.
+        arr = np.frombuffer(bytes(mv[start:n]), dtype=np.uint8)
+        length = arr[:-3].astype(np.uint16) | (arr[1:-2].astype(np.uint16) << 8)
+        ok = (length >= MIN_PACKET_LENGTH) & (length <= MAX_PACKET_LENGTH)
+        ok &= _ROUTING_LUT[arr[2:-1], arr[3:]]
+        candidates = np.flatnonzero(ok)
+        buf = self._buf
+        for c in candidates.tolist():
+            i = start + c
+            verdict = self._confirm_candidate(buf, i, n)
+            if verdict is True:
+                return i
+            if verdict is None:
+                return -(i + 1)  # need more bytes to judge this candidate
+        return -(max(start, n - 3) + 1)
+
+    @staticmethod
+    def _confirm_candidate(buf: bytearray, i: int, n: int) -> bool | None:
+        """True: resume here. False: not here. None: cannot tell yet (need more data)."""
+        length = buf[i] | (buf[i + 1] << 8)
+        if (
+            length == IMAGE_HEADER_PACKET_LENGTH
+            and (buf[i + 2] & ~0x40) == _IMAGE_ROUTE0_NOLAST
+            and buf[i + 3] == IMAGE_ROUTE1
+            and (n - i < 5 or buf[i + 4] == IMAGE_HEADER_MAGIC)
+        ):
+            # Looks like an image header: all 11 fields decide.
+            if n - i < LENGTH_PREFIX_SIZE + length:
+                return None
+            return ImageHeader.parse(buf[i + 4 : i + 15]) is not None
+        # Any other packet: demand a chain of plausible headers behind it.
+        j = i
+        for _ in range(RESYNC_CHAIN_PACKETS - 1):
+            j += LENGTH_PREFIX_SIZE + (buf[j] | (buf[j + 1] << 8))
+            if n - j < 4:
+                return None
+            nxt = buf[j] | (buf[j + 1] << 8)
+            if not (
+                MIN_PACKET_LENGTH <= nxt <= MAX_PACKET_LENGTH
+                and _plausible_routing(buf[j + 2], buf[j + 3])
+            ):
+                return False
+        return True
+
+    def _lose_sync(self) -> None:
+        self._synced = False
+        self.stats.resyncs += 1
+        if self._pending is not None:
+            self._drop_pending()
+        if self._unconfirmed_released:
+            self.stats.frames_suspect += 1
+            self._unconfirmed_released = False
+        if self._assembly is not None:
+            self._drop_assembly(DropReason.CORRUPT)
+
+    def _handle_packet(
+        self, mv: memoryview, start: int, end: int, r0: int, r1: int, now: float, started: float
+    ) -> bool:
+        """Act on one well-framed packet; False if it shows that sync was lost."""
+        self.stats.packets += 1
+        size = end - start
+        if (r0 & ~0x40) != _IMAGE_ROUTE0_NOLAST or r1 != IMAGE_ROUTE1:
+            self.stats.foreign_packets += 1
+            if self.foreign_aborts_frame and self._assembly is not None:
+                self._drop_assembly(DropReason.CORRUPT)
+            self._events.append(PacketReceived(CPXPacket.from_routed(mv[start - 2 : end])))
+            return True
+        asm = self._assembly
+        header: ImageHeader | None = None
+        if size == IMAGE_HEADER_SIZE and mv[start] == IMAGE_HEADER_MAGIC:
+            header = ImageHeader.parse(mv[start:end])
+            if header is None:
+                # Magic and length of a header with impossible fields: most likely
+                # misaligned garbage that may hide a real header inside; look there.
+                self.stats.invalid_image_headers += 1
+                return False
+        if asm is not None:
+            remaining = asm.header.size - asm.filled
+            if header is not None and size != remaining:
+                # A new header while chunks are still owed: chunks were lost.
+                self._drop_assembly(DropReason.CORRUPT)
+            elif size > remaining:
+                self._drop_assembly(DropReason.CORRUPT)
+                self.stats.orphan_chunks += 1
+                return True
+            else:
+                asm.buf[asm.filled : asm.filled + size] = mv[start:end]
+                asm.filled += size
+                if asm.filled == asm.header.size:
+                    self._complete(now)
+                return True
+        if header is None:
+            self.stats.orphan_chunks += 1
+            return True
+        seq = self._next_seq
+        self._next_seq += 1
+        self._assembly = _Assembly(header, seq, started, bytearray(header.size))
+        return True
+
+    def _complete(self, now: float) -> None:
+        asm = self._assembly
+        assert asm is not None
+        self._assembly = None
+        h = asm.header
+        frame = Frame(
+            width=h.width,
+            height=h.height,
+            depth=h.depth,
+            fmt=h.fmt,
+            data=bytes(asm.buf),
+            seq=asm.seq,
+            arrival=now,
+            first_byte_time=asm.first_byte_time,
+            bayer=self.bayer,
+        )
+        if self.confirm_frames:
+            self._pending = frame
+        else:
+            self.stats.frames += 1
+            self._unconfirmed_released = True
+            self._events.append(FrameReceived(frame))
+
+    def _release_pending(self) -> None:
+        frame = self._pending
+        assert frame is not None
+        self._pending = None
+        self.stats.frames += 1
+        self._events.append(FrameReceived(frame))
+
+    def _drop_pending(self) -> None:
+        frame = self._pending
+        assert frame is not None
+        self._pending = None
+        self.stats.frames_dropped_corrupt += 1
+        self._events.append(FrameDropped(frame.seq, DropReason.CORRUPT))
+
+    def _drop_assembly(self, reason: DropReason) -> None:
+        asm = self._assembly
+        assert asm is not None
+        self._assembly = None
+        if reason is DropReason.TRUNCATED:
+            self.stats.frames_dropped_truncated += 1
+        else:
+            self.stats.frames_dropped_corrupt += 1
+        self._events.append(FrameDropped(asm.seq, reason))
