@@ -1,0 +1,1 @@
+"""The software-in-the-loop simulator: world, camera, drone, deck and radio."""
