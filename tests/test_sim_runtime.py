@@ -15,6 +15,7 @@ from ocu.detector import FakeDetector
 from ocu.mission import MissionTimeouts
 from ocu.server import DroneSpec, fly
 from ocu.sim.drone import DroneParams
+from ocu.sim.oracle import OracleDetector
 from ocu.sim.runtime import SimConfig, SimRuntime
 from ocu.sim.timing import LinkTiming
 
@@ -168,3 +169,40 @@ async def test_a_collision_is_recorded_and_ends_the_run():
     assert outcome.collision.x == pytest.approx(0.5 - 0.065, abs=0.02)
     assert outcome.min_clearance_m <= 0.0
     assert not outcome.landed
+
+
+@dataclass(frozen=True)
+class StandInTruthBox:
+    obstacle_id: int
+    cls: int
+    xm: float
+    ym: float
+    xM: float
+    yM: float
+    visible_fraction: float = 1.0
+
+
+class SideBoxCamera(FlatCamera):
+    """One box at the left edge: seen, but outside the critical field of view."""
+
+    def render(self, pose: Any, yaw_rate_dps: float) -> Rendered:
+        frame = super().render(pose, yaw_rate_dps)
+        frame.boxes = [StandInTruthBox(0, 1, 5.0, 60.0, 60.0, 180.0)]
+        return frame
+
+
+@pytest.mark.integration
+@pytest.mark.timeout(60)
+async def test_an_oracle_on_the_ocu_finds_the_truth_of_every_frame_it_gets():
+    rt = SimRuntime(config(fmt=FrameFormat.RAW), camera_factory=lambda c: SideBoxCamera())
+    oracle = OracleDetector(rt.deck.boxes_for)
+    async with rt:
+        host, port = rt.deck_address
+        report = await fly(
+            [DroneSpec(host, port, rt.radio_uri)], oracle, [(1.0, 0.0)], timeouts=TIMEOUTS
+        )
+    assert report.completed, report.drones[0].result
+    stats = report.drones[0].pipeline
+    assert stats.processed > 10
+    assert oracle.unknown_frames == 0
+    assert stats.obstacles_sent == stats.processed  # the side box, every time

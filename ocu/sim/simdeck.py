@@ -26,6 +26,7 @@ import collections
 import contextlib
 import hashlib
 import logging
+import threading
 import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
@@ -90,7 +91,9 @@ class TruthLog:
     """Bounded map: frame key -> FrameTruth, oldest forgotten first.
 
     Two frames with identical pixels share a key; the later one wins (a blank
-    stand-in image repeated, say: its truth is then the latest).
+    stand-in image repeated, say: its truth is then the latest). Thread-safe:
+    the deck adds on the event loop while an oracle detector looks up from the
+    OCU's inference thread.
     """
 
     def __init__(self, capacity: int = DEFAULT_TRUTH_CAPACITY) -> None:
@@ -98,18 +101,21 @@ class TruthLog:
             raise ValueError(f"TruthLog capacity must be >= 1, got {capacity}")
         self.capacity = capacity
         self._entries: collections.OrderedDict[bytes, FrameTruth] = collections.OrderedDict()
+        self._lock = threading.Lock()
 
     def add(self, key: bytes, truth: FrameTruth) -> None:
-        self._entries.pop(key, None)
-        self._entries[key] = truth
-        while len(self._entries) > self.capacity:
-            self._entries.popitem(last=False)
+        with self._lock:
+            self._entries.pop(key, None)
+            self._entries[key] = truth
+            while len(self._entries) > self.capacity:
+                self._entries.popitem(last=False)
 
     def get(self, key: bytes) -> FrameTruth | None:
-        return self._entries.get(key)
+        with self._lock:
+            return self._entries.get(key)
 
     def lookup(self, gray: np.ndarray) -> FrameTruth | None:
-        return self._entries.get(frame_key(gray))
+        return self.get(frame_key(gray))
 
     def __len__(self) -> int:
         return len(self._entries)
