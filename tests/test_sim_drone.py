@@ -298,3 +298,22 @@ def test_the_firmware_flies_the_sim_drone_to_a_waypoint_and_lands():
     e = drone.estimate()
     assert math.hypot(e.x - 1.0, e.y) < 0.1  # the planner's radius, on the estimate
     assert math.hypot(drone.truth().x - 1.0, drone.truth().y) < 0.25  # plus the drift
+
+
+def test_contacts_agree_with_the_worlds_footprints_and_room():
+    from ocu.sim.world import Footprint, Room, paper_scenario
+
+    fp = Footprint(2.0, 0.5, 0.5, 1.0, 30.0, obstacle_id=3)
+    for x, y in [(2.0, 0.5), (2.3, 0.9), (1.0, 0.0), (2.6, 1.4), (2.2, -0.2)]:
+        assert signed_distance(x, y, fp) == pytest.approx(fp.signed_distance(x, y), abs=1e-9)
+    scenario = paper_scenario()
+    d = airborne(start=scenario.start)
+    assert d.collided_with(scenario.footprints()) is None
+    d.state.x = 2.0 - 0.25 - 0.05  # 5 cm from the obstacle's face: inside the radius
+    assert d.collided_with(scenario.footprints()).obstacle_id == 0
+    d.check(scenario.footprints(), scenario.room)
+    assert d.crashed and d.crash_reason == "collision"
+    out_of_room = airborne(start=(0.0, 0.0, 0.0))
+    out_of_room.state.x = 10.0
+    out_of_room.check([], Room(-1.0, 1.0, -1.0, 1.0))
+    assert out_of_room.crash_reason == "left the room"

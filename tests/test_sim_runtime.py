@@ -206,3 +206,35 @@ async def test_an_oracle_on_the_ocu_finds_the_truth_of_every_frame_it_gets():
     assert stats.processed > 10
     assert oracle.unknown_frames == 0
     assert stats.obstacles_sent == stats.processed  # the side box, every time
+
+
+@pytest.mark.integration
+@pytest.mark.timeout(60)
+async def test_the_real_camera_renders_the_paper_scenario_from_the_true_pose():
+    from ocu.deck import DeckClient
+    from ocu.protocol import ObstacleClass
+    from ocu.sim.camera import TruthBox
+    from ocu.sim.world import paper_scenario
+
+    scenario = paper_scenario(ObstacleClass.LARGE)
+    rt = SimRuntime(config(scenario=scenario, fmt=FrameFormat.JPEG))
+    async with rt, DeckClient(*rt.deck_address) as client:
+        frames = []
+        async for frame in client.frames():
+            frames.append(frame)
+            if len(frames) == 3:
+                break
+    assert rt.deck.error is None
+    for frame in frames:
+        assert (frame.width, frame.height) == (W, H)
+        truth = rt.deck.truth_for(frame.to_gray())
+        assert truth is not None
+        # On the floor at A, facing B: the large obstacle 2 m ahead, centred.
+        assert truth.pose == rt.drone.truth()
+        (box,) = truth.boxes
+        assert isinstance(box, TruthBox) and box.obstacle_id == 0
+        assert box.cls == ObstacleClass.LARGE
+        assert box.xm < W / 2 < box.xM
+    outcome = rt.outcome()
+    assert not outcome.collided and not outcome.reached_final and not outcome.landed
+    assert outcome.final_distance_m == pytest.approx(4.0)
