@@ -231,8 +231,23 @@ class _Surface:
     origin: np.ndarray  # (3,) m, world position of texel (0, 0)'s centre
     eu: np.ndarray  # (3,) m per texel along a texture row (left to right)
     ev: np.ndarray  # (3,) m per texel down a texture column (top to bottom)
-    texture: np.ndarray  # (th, tw) uint8 radiance, lighting baked in
-    mean: int  # the texture's mean, for faces too small to warp
+    make: Callable[[_Textures], np.ndarray]  # -> (th, tw) uint8 radiance, lighting baked in
+    seed: np.random.SeedSequence  # this face's own stream: textures do not depend on view order
+    _texture: np.ndarray | None = None
+    _mean: int = 0
+
+    @property
+    def texture(self) -> np.ndarray:
+        """Made on first sight: most clutter faces are never seen in a short flight."""
+        if self._texture is None:
+            self._texture = self.make(_Textures(np.random.default_rng(self.seed)))
+            self._mean = int(self._texture.mean())
+        return self._texture
+
+    @property
+    def mean(self) -> int:
+        """The texture's mean, for faces too small to warp."""
+        return int(self.texture.mean()) if self._texture is None else self._mean
 
 
 @dataclass
@@ -246,7 +261,7 @@ class _Solid:
     center: np.ndarray = field(default_factory=lambda: np.zeros(3))  # (3,) m, world
 
 
-def _rect(center, normal, up, half_w, half_h, ppm, texture_fn) -> _Surface:
+def _rect(center, normal, up, half_w, half_h, ppm, texture_fn, seed) -> _Surface:
     """A rectangle seen from the side its normal points to: `up` is the texture's
     up, right = (-normal) x up, so row 0 of the texture is its top edge."""
     n, up = np.asarray(normal, float), np.asarray(up, float)
@@ -259,9 +274,14 @@ def _rect(center, normal, up, half_w, half_h, ppm, texture_fn) -> _Surface:
     tw = max(2, round(2 * half_w * ppm))
     th = max(2, round(2 * half_h * ppm))
     eu, ev = (tr - tl) / tw, (bl - tl) / th
-    tex = texture_fn(tw, th, tl, eu, ev, n)
     return _Surface(
-        np.array([tl, tr, br, bl]), n, tl + 0.5 * (eu + ev), eu, ev, tex, int(tex.mean())
+        np.array([tl, tr, br, bl]),
+        n,
+        tl + 0.5 * (eu + ev),
+        eu,
+        ev,
+        lambda tex: texture_fn(tex, tw, th, tl, eu, ev, n),
+        seed,
     )
 
 
@@ -445,7 +465,7 @@ class Camera:
                 raise ValueError(f"obstacle id {o.id} > {_MAX_OBSTACLE_ID}: the id buffer is uint8")
         self.seed = scenario.seed if seed is None else int(seed)
         tex_seq, noise_seq = np.random.SeedSequence([self.seed, 0x5EED]).spawn(2)
-        self._tex = _Textures(np.random.default_rng(tex_seq))
+        self._tex_seq = tex_seq
         self._rng = np.random.default_rng(noise_seq)
         self.K = cfg.K
         self._build_scene()
@@ -474,10 +494,11 @@ class Camera:
         )
         self._room_faces = np.array([f.corners for f in self.room_surfaces])
         self._room_normals = np.array([f.normal for f in self.room_surfaces])
-        self._background = int(np.mean([f.mean for f in self.room_surfaces]))
+        # Shows only through cracks between faces, or when the camera leaves the room.
+        self._background = int(min(255, sc.room.wall_shade * lighting.ambient * RADIANCE_SCALE))
 
-    @staticmethod
     def _cuboid_faces(
+        self,
         center: np.ndarray,
         size: Sequence[float],
         yaw_deg: float,
@@ -497,16 +518,21 @@ class Camera:
         ]
         if not floor_standing:  # the bottom face is visible only from below
             specs.append((-az, ax, hy, hx, hz))
-        return [_rect(center + n * d, n, up, hw, hh, ppm, texture_fn) for n, up, hw, hh, d in specs]
+        return [
+            _rect(center + n * d, n, up, hw, hh, ppm, texture_fn, self._face_seed())
+            for n, up, hw, hh, d in specs
+        ]
+
+    def _face_seed(self) -> np.random.SeedSequence:
+        return self._tex_seq.spawn(1)[0]
 
     def _obstacle_solid(self, o: Obstacle, lighting: Lighting) -> _Solid:
         depth, width, height = o.size
         center = np.array([o.x, o.y, height / 2])
         boxes = o.boxes()
         ppm = self.config.texture_ppm
-        tex = self._tex
 
-        def texture(tw, th, tl, eu, ev, n):
+        def texture(tex, tw, th, tl, eu, ev, n):
             img = np.empty((th, tw), np.float32)
             top = abs(n[2]) > 0.5
             w_m, h_m = np.linalg.norm(eu) * tw, np.linalg.norm(ev) * th
@@ -530,10 +556,9 @@ class Camera:
 
     def _clutter_solid(self, b: Box, lighting: Lighting) -> _Solid:
         ppm = self.config.clutter_ppm
-        tex = self._tex
         floor_standing = b.bottom <= 1e-6
 
-        def texture(tw, th, tl, eu, ev, n):
+        def texture(tex, tw, th, tl, eu, ev, n):
             top = abs(n[2]) > 0.5
             w_m, h_m = np.linalg.norm(eu) * tw, np.linalg.norm(ev) * th
             shade, mat = b.shade, b.material
@@ -544,7 +569,7 @@ class Camera:
                 img = tex.wood(tw, th, shade)
                 # A desk: the knee space under its top on the long sides.
                 if not top and w_m > 1.0 and 0.5 < h_m < 0.9:
-                    _band(img, 0.06 * ppm, th, 0.45 * ppm, tw - 0.45 * ppm, shade * 0.3)
+                    _band(img, 0.06 * ppm, th, 0.45 * ppm, tw - 0.45 * ppm, shade * 0.45)
             elif mat == "metal":
                 img = tex.metal(tw, th, shade, 0.0 if top else h_m, ppm)
             elif mat == "fabric":
@@ -568,17 +593,17 @@ class Camera:
         return _Solid(faces, b.footprint(), 0, None, np.array(b.center))
 
     def _room_surfaces(self, room: Room, lighting: Lighting) -> list[_Surface]:
-        ppm, tex, rng = self.config.room_ppm, self._tex, self._tex.rng
+        ppm = self.config.room_ppm
         xc, yc = (room.x_min + room.x_max) / 2, (room.y_min + room.y_max) / 2
         hx, hy, hz = (room.x_max - room.x_min) / 2, (room.y_max - room.y_min) / 2, room.height / 2
         solids = self.solids
 
-        def floor_tex(tw, th, tl, eu, ev, n):
+        def floor_tex(tex, tw, th, tl, eu, ev, n):
             img = _floor_albedo(tex, room, tw, th, ppm)
             ambient, key = _floor_shadows(solids, lighting, tw, th, tl, eu, ev)
             return _to_dn(img * (lighting.ambient * ambient + key))
 
-        def ceiling_tex(tw, th, tl, eu, ev, n):
+        def ceiling_tex(tex, tw, th, tl, eu, ev, n):
             img = tex.plain(tw, th, 0.8, 0.02, 30)
             tile = 0.6 * ppm
             for r in np.arange(0, th, tile):
@@ -591,20 +616,20 @@ class Camera:
                     _band(rad, r, r + tile, c, c + tile, 1.0)
             return _to_dn(rad)
 
-        def wall_tex(tw, th, tl, eu, ev, n):
-            img = _wall_albedo(tex, rng, room.wall_shade, tw, th, ppm)
+        def wall_tex(tex, tw, th, tl, eu, ev, n):
+            img = _wall_albedo(tex, tex.rng, room.wall_shade, tw, th, ppm)
             # Walls are lit from the ceiling: brighter near the top.
             grad = np.linspace(1.1, 0.85, th, dtype=np.float32)[:, None]
             return _to_dn(img * grad * _lit(img, n, lighting) * _contact(th, ev, tl, n))
 
         x, y, z = np.array([1.0, 0, 0]), np.array([0, 1.0, 0]), np.array([0, 0, 1.0])
         return [
-            _rect((xc, yc, 0.0), z, x, hy, hx, ppm, floor_tex),
-            _rect((xc, yc, room.height), -z, x, hy, hx, ppm, ceiling_tex),
-            _rect((room.x_min, yc, hz), x, z, hy, hz, ppm, wall_tex),
-            _rect((room.x_max, yc, hz), -x, z, hy, hz, ppm, wall_tex),
-            _rect((xc, room.y_min, hz), y, z, hx, hz, ppm, wall_tex),
-            _rect((xc, room.y_max, hz), -y, z, hx, hz, ppm, wall_tex),
+            _rect((xc, yc, 0.0), z, x, hy, hx, ppm, floor_tex, self._face_seed()),
+            _rect((xc, yc, room.height), -z, x, hy, hx, ppm, ceiling_tex, self._face_seed()),
+            _rect((room.x_min, yc, hz), x, z, hy, hz, ppm, wall_tex, self._face_seed()),
+            _rect((room.x_max, yc, hz), -x, z, hy, hz, ppm, wall_tex, self._face_seed()),
+            _rect((xc, room.y_min, hz), y, z, hx, hz, ppm, wall_tex, self._face_seed()),
+            _rect((xc, room.y_max, hz), -y, z, hx, hz, ppm, wall_tex, self._face_seed()),
         ]
 
     def _build_order(self) -> None:
@@ -665,7 +690,7 @@ class Camera:
             fpn = rng.normal(0.0, cfg.fixed_pattern_sigma, (1, w))
             bank = [
                 np.round(
-                    rng.normal(0.0, cfg.noise_sigma, (rows, w))
+                    rng.standard_normal((rows, w), dtype=np.float32) * cfg.noise_sigma
                     + rng.normal(0.0, cfg.row_noise_sigma, (rows, 1))
                     + fpn
                 ).astype(np.int16)

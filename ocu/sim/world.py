@@ -426,7 +426,7 @@ class Scenario:
             out += [f"{what_b}: {p}" for p in b.problems()]
             if not room.contains_footprint(fp):
                 out.append(f"{what_b} is not inside the room")
-            if b.bottom < -1e-9 or b.top > room.height + 1e-9:
+            if b.bottom < -1e-6 or b.top > room.height + 1e-6:
                 out.append(f"{what_b} is not between the floor and the ceiling")
             if b.obstacle_id is not None:
                 out.append(f"{what_b} has an obstacle_id; clutter must have None")
