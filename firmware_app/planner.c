@@ -68,10 +68,7 @@ void planner_init(planner_t *p, const planner_config_t *cfg) {
   p->waypoint_count = 0;
   p->waypoint_index = 0;
   p->done = 0;
-  p->safety = 1.0f;
-  p->v_rep = 0.0f;
-  p->risk = 0.0f;
-  p->last_psi_r = 0.0f;
+  planner_reset_filters(p);
 }
 
 int planner_set_config(planner_t *p, const planner_config_t *cfg) {
@@ -94,6 +91,13 @@ int planner_set_waypoints(planner_t *p, const float *xy, int count) {
   p->waypoint_index = 0;
   p->done = 0;
   return PLANNER_OK;
+}
+
+void planner_reset_filters(planner_t *p) {
+  p->safety = 1.0f;
+  p->v_rep = 0.0f;
+  p->risk = 0.0f;
+  p->last_psi_r = 0.0f;
 }
 
 /* Both filters take one new raw sample per processed frame. */
@@ -152,69 +156,47 @@ int planner_observe_box(planner_t *p, float xm, float ym, float xM, float yM,
   return PLANNER_OK;
 }
 
-static void output_zero(const planner_t *p, planner_output_t *out) {
-  out->v_forward = 0.0f;
-  out->yaw_rate = 0.0f;
-  out->safety = p->safety;
-  out->v_rep = p->v_rep;
-  out->risk = p->risk;
-  out->psi_r = 0.0f;
-  out->psi_rep = 0.0f;
-  out->waypoint_index = p->waypoint_index;
-  out->event = PLANNER_EVENT_NONE;
-  out->done = p->done;
-}
-
 int planner_step(planner_t *p, float x, float y, float yaw_deg,
                  planner_output_t *out) {
   const float pose[] = {x, y, yaw_deg};
-  if (!finite_all(pose, 3)) {
-    output_zero(p, out);
-    return PLANNER_ERR_INVALID;
-  }
-  if (p->done || p->waypoint_count == 0) {
-    output_zero(p, out);
-    return PLANNER_OK;
-  }
+  const bool pose_ok = finite_all(pose, 3);
+  /* Zeros unless the planner drives: an invalid pose, no plan, the mission
+   * done, or a waypoint reached on this tick (stayOnTarget). */
+  float v_d = 0.0f, yaw_rate = 0.0f, psi_r = 0.0f, psi_rep = 0.0f;
+  int event = PLANNER_EVENT_NONE;
 
-  const float xg = p->waypoints[2 * p->waypoint_index] - x;
-  const float yg = p->waypoints[2 * p->waypoint_index + 1] - y;
-  const float dist = sqrtf(xg * xg + yg * yg);
-
-  if (dist < p->cfg.target_radius) {
-    /* stayOnTarget / updateTarget: stop for this tick, head for the next. */
-    p->last_psi_r = 0.0f;
-    int event;
-    if (p->waypoint_index + 1 < p->waypoint_count) {
-      p->waypoint_index++;
-      event = PLANNER_EVENT_WAYPOINT_REACHED;
+  if (pose_ok && !p->done && p->waypoint_count > 0) {
+    const float xg = p->waypoints[2 * p->waypoint_index] - x;
+    const float yg = p->waypoints[2 * p->waypoint_index + 1] - y;
+    const float dist = sqrtf(xg * xg + yg * yg);
+    if (dist < p->cfg.target_radius) {
+      /* updateTarget: stop for this tick, head for the next waypoint. */
+      if (p->waypoint_index + 1 < p->waypoint_count) {
+        p->waypoint_index++;
+        event = PLANNER_EVENT_WAYPOINT_REACHED;
+      } else {
+        p->done = 1;
+        event = PLANNER_EVENT_FINAL_REACHED;
+      }
     } else {
-      p->done = 1;
-      event = PLANNER_EVENT_FINAL_REACHED;
+      const float yaw = yaw_deg / RAD_TO_DEG;
+      const float cy = cosf(yaw);
+      const float sy = sinf(yaw);
+      const float dx = cy * xg + sy * yg;
+      const float dy = -sy * xg + cy * yg;
+      psi_r = atan2f(dy, dx) * RAD_TO_DEG;
+      if (psi_r <= -180.0f) {
+        psi_r = 180.0f; /* the contract's range is (-180, 180] */
+      }
+      const float heading = 1.0f - fabsf(psi_r) / 180.0f;
+      v_d = fminf(p->cfg.v_max, dist * p->safety * heading);
+      psi_rep = atan2f(p->v_rep, v_d) * RAD_TO_DEG;
+      yaw_rate = clampf((psi_r * p->safety + psi_rep) / p->cfg.dt,
+                        -p->cfg.yaw_rate_max, p->cfg.yaw_rate_max);
     }
-    output_zero(p, out);
-    out->event = event;
-    return PLANNER_OK;
+    p->last_psi_r = psi_r;
   }
 
-  const float yaw = yaw_deg / RAD_TO_DEG;
-  const float cy = cosf(yaw);
-  const float sy = sinf(yaw);
-  const float dx = cy * xg + sy * yg;
-  const float dy = -sy * xg + cy * yg;
-  float psi_r = atan2f(dy, dx) * RAD_TO_DEG;
-  if (psi_r <= -180.0f) {
-    psi_r = 180.0f; /* the contract's range is (-180, 180] */
-  }
-
-  const float heading = 1.0f - fabsf(psi_r) / 180.0f;
-  const float v_d = fminf(p->cfg.v_max, dist * p->safety * heading);
-  const float psi_rep = atan2f(p->v_rep, v_d) * RAD_TO_DEG;
-  const float yaw_rate =
-      clampf((psi_r * p->safety + psi_rep) / p->cfg.dt, -p->cfg.yaw_rate_max,
-             p->cfg.yaw_rate_max);
-
-  p->last_psi_r = psi_r;
   out->v_forward = v_d;
   out->yaw_rate = yaw_rate;
   out->safety = p->safety;
@@ -223,7 +205,7 @@ int planner_step(planner_t *p, float x, float y, float yaw_deg,
   out->psi_r = psi_r;
   out->psi_rep = psi_rep;
   out->waypoint_index = p->waypoint_index;
-  out->event = PLANNER_EVENT_NONE;
-  out->done = 0;
-  return PLANNER_OK;
+  out->event = event;
+  out->done = p->done;
+  return pose_ok ? PLANNER_OK : PLANNER_ERR_INVALID;
 }

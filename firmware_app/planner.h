@@ -104,6 +104,11 @@ int planner_set_config(planner_t *p, const planner_config_t *cfg);
  * their state. Returns PLANNER_OK or PLANNER_ERR_INVALID (nothing changed). */
 int planner_set_waypoints(planner_t *p, const float *xy, int count);
 
+/* Forgets past observations: S = 1, v_rep = 0, risk = 0 (as at init). The
+ * state machine calls it when the planner takes over, so frames seen on the
+ * ground or while hovering do not steer the first metres. */
+void planner_reset_filters(planner_t *p);
+
 /* A processed frame with no obstacle. */
 void planner_observe_none(planner_t *p);
 

@@ -158,6 +158,11 @@ static void handle_command(sm_t *sm, uint32_t now_ms, const nav_command_t *cmd) 
     return;
   }
   sm_result_t result = apply_command(sm, now_ms, cmd);
+  if (result == SM_RESULT_ACCEPTED && cmd->command == NAV_CMD_START) {
+    /* The planner takes over from S = 1: frames seen on the ground or while
+     * hovering must not steer the first metres. */
+    planner_reset_filters(&sm->planner);
+  }
   sm->last_cmd_seq = cmd->seq;
   sm->have_cmd = true;
   sm->last_cmd_result = (uint8_t)result;
@@ -368,14 +373,9 @@ void sm_step(sm_t *sm, uint32_t now_ms, const sm_pose_t *pose,
     break;
   case SM_STATE_READY:
     if (drive) {
-      out->setpoint = SM_SETPOINT_VELOCITY;
-      out->vx = out->plan.v_forward;
-      out->vy = 0.0f;
+      set_position(out, SM_SETPOINT_VELOCITY, now_pose, sm->target_height);
+      out->vx = out->plan.v_forward; /* vy stays 0: the planner flies forward */
       out->yaw_rate = out->plan.yaw_rate;
-      out->z = sm->target_height;
-      out->x = now_pose->x;
-      out->y = now_pose->y;
-      out->yaw_deg = now_pose->yaw_deg;
     } else {
       set_position(out, SM_SETPOINT_HOLD, &sm->hold, sm->target_height);
     }
@@ -402,7 +402,6 @@ void sm_step(sm_t *sm, uint32_t now_ms, const sm_pose_t *pose,
 }
 
 void sm_state_message(const sm_t *sm, uint32_t now_ms, nav_state_t *msg) {
-  *msg = (nav_state_t){0};
   msg->state = (uint8_t)sm->state;
   msg->event = sm->last_event;
   msg->event_count = sm->event_count;

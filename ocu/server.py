@@ -17,6 +17,7 @@ from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 
+from ocu.cpx import Frame
 from ocu.deck import DeckClient
 from ocu.detector import Detector
 from ocu.mission import Mission, MissionResult, MissionTimeouts
@@ -35,6 +36,11 @@ class DroneSpec:
     deck_port: int = 5000
     radio: str = "radio://0/80/2M/E7E7E7E7E7"
     bayer: bool = False  # a colour camera module (Bayer BG mosaic)
+    # Hold each frame until the next packet proves where it ended (see
+    # ocu.cpx.CPXParser). Off by default in flight: on the deck that costs a
+    # whole frame interval (~120 ms) of reaction time, while TCP already keeps
+    # the bytes intact; damage found late is still counted (frames_suspect).
+    confirm_frames: bool = False
 
 
 @dataclass
@@ -64,6 +70,7 @@ async def fly(
     runlog: RunLog | None = None,
     timeouts: MissionTimeouts | None = None,
     link_factory: Callable[[str], RadioLink] = CflibLink,
+    capture_time: Callable[[Frame], float | None] | None = None,
 ) -> FlightReport:
     """Flies every drone's mission at once; each lands on its own failure."""
     report = FlightReport(folder=runlog.folder if runlog else None)
@@ -86,7 +93,11 @@ async def fly(
             pipeline = DronePipeline(detector, link, executor=executor, runlog=runlog, drone_id=i)
             run.pipeline = pipeline.stats
             deck = DeckClient(
-                spec.deck_host, spec.deck_port, bayer=spec.bayer, on_frame=pipeline.submit
+                spec.deck_host,
+                spec.deck_port,
+                bayer=spec.bayer,
+                confirm_frames=spec.confirm_frames,
+                on_frame=pipeline.submit,
             )
             decks.append(deck)
             deck.start()

@@ -266,6 +266,17 @@ def test_start_after_a_plan_then_the_planner_drives():
     assert out.plan.v_forward == out.vx
 
 
+def test_start_forgets_what_was_seen_before_the_planner_took_over():
+    d = hovering_drone()
+    d.upload([(4.0, 0.0)])
+    wide = Detection(1, 0, ObstacleClass.LARGE, 0.9, 10.0, 10.0, 314.0, 230.0, 324, 244)
+    d.send(wide.serialize())  # seen while hovering
+    assert d.sm._sm.planner.safety <= 0.5
+    d.command(CommandKind.START)
+    out = d.tick()
+    assert out.plan.safety == 1.0 and out.plan.v_rep == 0.0
+
+
 def test_waypoint_then_final_then_hold_on_the_target():
     d = ready_drone(points=((1.0, 0.0), (2.0, 0.0)))
     d.until(lambda d: d.sm.last_event == Event.WAYPOINT_REACHED, perceive=True)
