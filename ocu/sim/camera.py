@@ -29,9 +29,11 @@ an order of magnitude too slow for >= 100 frames/s on one core:
    pairs whose screen boxes overlap constrain the order.
 3. Each visible face is clipped to the near plane (Sutherland-Hodgman),
    projected, and filled with its texture through one `cv2.warpPerspective`
-   into the face's screen rectangle, masked by `cv2.fillConvexPoly`. Textures
-   are made once, at construction, with the scenario's lighting baked in
-   (Lambert per face, floor contact and cast shadows): the world is static.
+   into the face's screen rectangle, masked by `cv2.fillConvexPoly`. Each
+   texture is made once, when its face is first seen, with the scenario's
+   lighting baked in (Lambert per face, floor contact and cast shadows): the
+   world is static. Every face draws from its own seeded stream, so a texture
+   does not depend on the order in which faces come into view.
 4. The same polygons go into an id buffer (obstacle id + 1, 0 for the rest), so
    truth boxes are those of each obstacle's *visible* pixels.
 5. A fixed pipeline of image stages, chosen once from the config: rolling

@@ -254,6 +254,7 @@ class _View:
     exposure: float
     camera: CameraConfig
     target: ObstacleClass | None
+    distance_m: float | None  # m, camera to the target's nearest face (None: no obstacle)
 
 
 def _camera_config(rng: np.random.Generator, cfg: DatasetConfig) -> CameraConfig:
@@ -407,6 +408,7 @@ def _draw_view(rng: np.random.Generator, cfg: DatasetConfig, target: ObstacleCla
             round(float(gain), _ROUND),
             _camera_config(rng, cfg),
             target,
+            round(d, _ROUND) if obstacles else None,
         )
 
 
@@ -446,10 +448,7 @@ def _make_image(args: tuple[int, int, ObstacleClass | None, DatasetConfig, str, 
         if target is None:
             if not render.boxes:
                 break
-        elif any(
-            a["iscrowd"] == 0 and a["category_id"] == category_id(target) and render.boxes
-            for a in anns
-        ) and _target_seen(render, cfg):
+        elif _target_seen(render, cfg):
             break
     else:
         raise RuntimeError(
@@ -474,6 +473,7 @@ def _make_image(args: tuple[int, int, ObstacleClass | None, DatasetConfig, str, 
             "exposure": view.exposure,
         },
         "target": None if target is None else target.name.lower(),
+        "target_distance_m": view.distance_m,
         "negative": target is None,
     }
     return {"image": image, "annotations": anns}
