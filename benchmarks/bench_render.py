@@ -65,6 +65,9 @@ def main() -> None:
     cam = Camera(cfg, sc, seed=0)
     build_s = time.perf_counter() - t0
     path = flight_path(args.frames)
+    t0 = time.perf_counter()
+    cam.render(*path[0])  # makes the textures of the faces in view
+    first_s = time.perf_counter() - t0
     for pose, rate in path[:20]:  # warm-up
         cam.render(pose, rate)
     fps = []
@@ -83,7 +86,10 @@ def main() -> None:
         f"scenario {sc.name}: {len(sc.all_boxes())} boxes, {cfg.width} x {cfg.height} px, "
         f"rolling shutter {'on' if cfg.rolling_shutter else 'off'}"
     )
-    print(f"camera construction (textures): {build_s * 1000:.0f} ms")
+    print(
+        f"camera construction: {build_s * 1000:.0f} ms; first frame (textures in view): "
+        f"{first_s * 1000:.0f} ms"
+    )
     print(
         f"render: median {statistics.median(fps):.0f} frames/s "
         f"({1000 / statistics.median(fps):.2f} ms/frame) over {args.runs} runs of "
