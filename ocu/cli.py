@@ -5,43 +5,184 @@ from __future__ import annotations
 import argparse
 import sys
 import textwrap
-import time
 from pathlib import Path
 
 from ocu import __version__
 
+#: Where the shipped detector lives (issue: the learned model is the default).
+DEFAULT_MODEL = Path(__file__).resolve().parent / "models" / "detector.onnx"
+
+
+def _setup_logging(verbose: bool, quiet: bool = False) -> None:
+    import logging
+
+    level = logging.DEBUG if verbose else (logging.WARNING if quiet else logging.INFO)
+    logging.basicConfig(level=level, format="%(asctime)s %(levelname)-7s %(name)s: %(message)s")
+
+
+def _format(name: str):
+    from ocu.cpx import FrameFormat
+
+    return FrameFormat.JPEG if name == "jpeg" else FrameFormat.RAW
+
+
+def _detector(choice: str, runtime=None):
+    """'auto' (the shipped model if present, else the oracle), 'oracle', or a path."""
+    from ocu.detector import OnnxDetector
+
+    if choice == "oracle" or (choice == "auto" and not DEFAULT_MODEL.exists()):
+        return None  # the caller builds the oracle where the truth is
+    return OnnxDetector(DEFAULT_MODEL if choice == "auto" else Path(choice))
+
 
 def _cmd_demo(args: argparse.Namespace) -> int:
-    from ocu import scripted_demo
-    from ocu.firmware import PlannerConfig
+    import asyncio
 
-    started = time.perf_counter()
-    planner = PlannerConfig.default().replace(k_vel=args.k_vel)
-    result = scripted_demo.run(target=(args.target_x, 0.0), planner=planner)
-    wall = time.perf_counter() - started
+    from ocu.sim.demo import run_demo
+    from ocu.sim.world import load_scenario
+
+    _setup_logging(args.verbose, quiet=not args.verbose)
+    try:
+        scenario = load_scenario(args.scenario)
+        detector = _detector(args.detector)
+    except (OSError, ValueError) as exc:
+        print(f"nanonav demo: {exc}")
+        return 2
     print(
-        "nanonav demo: the onboard C flies A=(0, 0) to B around a 'large' obstacle "
-        f"(k_vel {args.k_vel})"
+        f"nanonav demo: simulator + OCU over real sockets, scenario {scenario.name}, "
+        f"{args.format.upper()} frames, k_vel {args.k_vel}, "
+        f"detector {'oracle' if detector is None else detector.name}"
     )
-    for t, name in result.events:
-        print(f"  t={t / 1000:6.2f} s  {name}")
-    print(
-        f"reached B: {'yes' if result.reached else 'NO'}   collision: "
-        f"{'YES' if result.collided else 'no'}   landed: {'yes' if result.landed else 'NO'}"
-    )
-    print(
-        f"completion {result.time_ms} ms, path {result.path_m:.2f} m, "
-        f"closest approach {result.min_clearance_m * 100:.1f} cm, simulated in {wall:.2f} s"
-    )
-    if not args.no_plot:
-        try:
-            png = scripted_demo.plot(
-                result, scripted_demo.LARGE, (args.target_x, 0.0), args.out / "topview.png"
+    try:
+        result = asyncio.run(
+            run_demo(
+                scenario,
+                detector,
+                k_vel=args.k_vel,
+                fmt=_format(args.format),
+                seed=args.seed,
+                runs_root=args.runs,
             )
-            print(f"top view: {png}")
-        except ImportError:
-            print("(install matplotlib for the top-view plot)")
-    return 0 if result.reached and result.landed and not result.collided else 1
+        )
+    except KeyboardInterrupt:
+        print("interrupted: the drone was told to land")
+        return 130
+    print((result.folder / "summary.txt").read_text(), end="")
+    print(f"run folder: {result.folder} (topview.png, latency.png, logs)")
+    return 0 if result.ok else 1
+
+
+def _cmd_sim(args: argparse.Namespace) -> int:
+    import asyncio
+
+    from ocu.crtp_udp import Impairment
+    from ocu.sim.runtime import SimConfig, SimRuntime
+    from ocu.sim.world import load_scenario
+
+    _setup_logging(args.verbose)
+    try:
+        scenario = load_scenario(args.scenario)
+        config = SimConfig(
+            scenario=scenario,
+            fmt=_format(args.format),
+            deck_host=args.host,
+            deck_port=args.deck_port,
+            radio_host=args.host,
+            radio_port=args.radio_port,
+            seed=args.seed,
+            planner={"k_vel": args.k_vel},
+            uplink=Impairment(loss=args.loss, latency_s=args.latency_ms / 1000, seed=args.seed),
+            downlink=Impairment(
+                loss=args.loss, latency_s=args.latency_ms / 1000, seed=args.seed + 1
+            ),
+        )
+    except (OSError, ValueError) as exc:
+        print(f"nanonav sim: {exc}")
+        return 2
+
+    async def serve() -> None:
+        runtime = SimRuntime(config)
+        await runtime.start()
+        host, port = runtime.deck_address
+        print(f"simulated drone in scenario {scenario.name}")
+        print(f"  AI-deck (CPX over TCP): {host}:{port}")
+        print(f"  radio (cflib):          {runtime.radio_uri}")
+        print(f"fly it: nanonav fly --deck {host}:{port} --radio {runtime.radio_uri} --model PATH")
+        try:
+            while True:
+                await asyncio.sleep(1.0)
+                if runtime.finished:
+                    o = runtime.outcome()
+                    print(
+                        f"flight over: reached {o.reached_final}, collided {o.collided}, "
+                        f"path {o.path_length_m:.2f} m (the simulator keeps serving)"
+                    )
+        finally:
+            await runtime.stop()
+
+    try:
+        asyncio.run(serve())
+    except KeyboardInterrupt:
+        print("simulator stopped")
+    return 0
+
+
+def _cmd_experiment(args: argparse.Namespace) -> int:
+    from tqdm import tqdm
+
+    from ocu.sim import experiment as ex
+    from ocu.sim.lockstep import RunConfig
+    from ocu.sim.oracle import OracleErrors
+    from ocu.sim.world import paper_scenario
+
+    if args.name != "paper":
+        print(f"nanonav experiment: unknown experiment {args.name!r} (known: paper)")
+        return 2
+    try:
+        detector = _detector(args.detector)
+    except (OSError, ValueError) as exc:
+        print(f"nanonav experiment: {exc}")
+        return 2
+    errors = OracleErrors(box_noise_px=args.oracle_noise, miss_rate=args.oracle_miss)
+    base = RunConfig(scenario=paper_scenario(), fmt=_format(args.format), oracle=errors)
+    total = args.runs * len(ex.K_VALUES) * len(ex.CLASSES)
+    name = "oracle" if detector is None else detector.name
+    with tqdm(total=total, desc=f"paper experiment ({name})", unit="flight") as bar:
+        records = ex.run_experiment(
+            runs=args.runs,
+            fmt=_format(args.format),
+            detector=detector,
+            base=base,
+            seed0=args.seed,
+            on_run=lambda r: bar.update(1),
+        )
+    cells = ex.summarize(records)
+    table = ex.format_table(
+        cells,
+        f"Paper experiment, {args.runs} runs per cell, {args.format.upper()} timing, "
+        f"{name} detector (ours, with the paper's figures in brackets)",
+    )
+    print(table)
+    args.out.mkdir(parents=True, exist_ok=True)
+    ex.save(records, args.out)
+    (args.out / "table.md").write_text(table + "\n")
+    plots = ex.plot_paths(records, args.out)
+    print(
+        f"results: {args.out / 'runs.json'}, {args.out / 'table.md'}, " + ", ".join(map(str, plots))
+    )
+    return 0
+
+
+def _cmd_dataset(args: argparse.Namespace) -> int:
+    from ocu.sim import dataset
+
+    if args.splits:
+        paths = dataset.make_splits(args.out, args.n, args.seed, workers=args.workers)
+        print("\n".join(f"{split}: {path}" for split, path in paths.items()))
+    else:
+        seed = dataset.split_seed(args.seed, args.split)
+        print(dataset.generate(args.out, args.n, seed, args.split, workers=args.workers))
+    return 0
 
 
 def _cmd_fly(args: argparse.Namespace) -> int:
@@ -113,26 +254,87 @@ def build_parser() -> argparse.ArgumentParser:
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
     demo = sub.add_parser(
         "demo",
-        help="fly the onboard C from A to B around an obstacle (scripted, no drone needed)",
-        description=(
-            "Runs the drone's state machine and planner (the same C that flies) through "
-            "a take-off, the flight from A=(0, 0) to B around a box obstacle, and the "
-            "landing; prints the events and writes a top-view plot. Exits non-zero on a "
-            "collision or if B is not reached."
+        help="fly the simulated drone from A to B around an obstacle, with the OCU",
+        description=textwrap.fill(
+            "Runs the simulator (rendered camera, simulated Crazyflie running the onboard C, "
+            "simulated AI-deck and radio) and the OCU together in real time over the real "
+            "sockets, flies the scenario's waypoints, and writes a run folder with a top view "
+            "of the true and estimated paths, a latency breakdown, the logs and a summary. "
+            "Exits non-zero on a collision, a crash, or a mission that did not complete.",
+            width=78,
         ),
     )
-    demo.add_argument("--target-x", type=float, default=4.0, help="x of B in metres (4)")
     demo.add_argument(
-        "--k-vel",
-        type=float,
-        default=2.0,
-        help="strength of the repulsive action (2; the paper sweeps 0.5 to 2)",
+        "--scenario", default="paper", help="a scenario name or JSON file (default: paper)"
     )
     demo.add_argument(
-        "--out", type=Path, default=Path("runs/demo"), help="folder for the plot (runs/demo)"
+        "--detector",
+        default="auto",
+        help="'auto' (the shipped model, else the oracle), 'oracle', or an ONNX file",
     )
-    demo.add_argument("--no-plot", action="store_true", help="skip the plot")
+    demo.add_argument("--format", choices=["raw", "jpeg"], default="raw", help="deck stream")
+    demo.add_argument("--k-vel", type=float, default=1.5, help="repulsion strength (1.5)")
+    demo.add_argument("--seed", type=int, default=0, help="random seed of the world (0)")
+    demo.add_argument("--runs", type=Path, default=Path("runs"), help="run folders root (runs)")
+    demo.add_argument("-v", "--verbose", action="store_true", help="log everything")
     demo.set_defaults(func=_cmd_demo)
+
+    sim = sub.add_parser(
+        "sim",
+        help="run the simulated drone and AI-deck for an OCU to fly (nanonav fly)",
+        description=textwrap.fill(
+            "Serves a simulated Crazyflie that runs the onboard C behind cflib's udp:// "
+            "driver, and a simulated AI-deck streaming rendered frames over CPX/TCP with the "
+            "paper's timing, until Ctrl-C. Fly it with the printed nanonav fly command.",
+            width=78,
+        ),
+    )
+    sim.add_argument("--scenario", default="paper", help="scenario name or JSON file (paper)")
+    sim.add_argument("--format", choices=["raw", "jpeg"], default="raw", help="deck stream")
+    sim.add_argument("--host", default="127.0.0.1", help="address to serve on (127.0.0.1)")
+    sim.add_argument("--deck-port", type=int, default=5000, help="AI-deck TCP port (5000)")
+    sim.add_argument("--radio-port", type=int, default=19850, help="radio UDP port (19850)")
+    sim.add_argument("--k-vel", type=float, default=1.5, help="onboard planner k_vel (1.5)")
+    sim.add_argument("--loss", type=float, default=0.0, help="radio packet loss, 0..1 (0)")
+    sim.add_argument("--latency-ms", type=float, default=0.0, help="radio latency, ms (0)")
+    sim.add_argument("--seed", type=int, default=0)
+    sim.add_argument("-v", "--verbose", action="store_true")
+    sim.set_defaults(func=_cmd_sim)
+
+    exp = sub.add_parser(
+        "experiment",
+        help="reproduce the paper's flight experiment in the simulator (lockstep)",
+        description=textwrap.fill(
+            "Flies the paper's experiment (Sec. IV-C): obstacles short and large, k_vel in "
+            "{0.5, 0.7, 1, 1.5, 2}, N runs each, in the deterministic lockstep simulator, "
+            "and prints success rate, completion time and path length beside the paper's.",
+            width=78,
+        ),
+    )
+    exp.add_argument("name", choices=["paper"], help="the experiment")
+    exp.add_argument("--runs", type=int, default=5, help="runs per cell (5)")
+    exp.add_argument("--format", choices=["raw", "jpeg"], default="raw", help="link timing")
+    exp.add_argument("--detector", default="auto", help="'auto', 'oracle', or an ONNX model file")
+    exp.add_argument("--oracle-noise", type=float, default=0.0, help="oracle box jitter, px")
+    exp.add_argument("--oracle-miss", type=float, default=0.0, help="oracle miss rate, 0..1")
+    exp.add_argument("--seed", type=int, default=0, help="first run's seed (0)")
+    exp.add_argument(
+        "--out", type=Path, default=Path("runs/experiment-paper"), help="results folder"
+    )
+    exp.set_defaults(func=_cmd_experiment)
+
+    ds = sub.add_parser(
+        "dataset",
+        help="generate a synthetic COCO dataset of the four obstacle classes",
+        description="Renders frames with the simulator's camera and writes COCO JSON + PNGs.",
+    )
+    ds.add_argument("--out", type=Path, required=True, help="output folder")
+    ds.add_argument("--n", type=int, default=1000, help="images (1000)")
+    ds.add_argument("--seed", type=int, default=0, help="base seed (0)")
+    ds.add_argument("--split", default="train", help="split name for one split (train)")
+    ds.add_argument("--splits", action="store_true", help="write train/val/test 80/10/10")
+    ds.add_argument("--workers", type=int, default=1, help="rendering processes (1)")
+    ds.set_defaults(func=_cmd_dataset)
 
     fly = sub.add_parser(
         "fly",

@@ -90,7 +90,14 @@ async def fly(
             await link.open()
             if runlog:
                 runlog.event(EventKind.EVENT, f"radio {spec.radio} open", i)
-            pipeline = DronePipeline(detector, link, executor=executor, runlog=runlog, drone_id=i)
+            pipeline = DronePipeline(
+                detector,
+                link,
+                executor=executor,
+                runlog=runlog,
+                drone_id=i,
+                capture_time=capture_time,
+            )
             run.pipeline = pipeline.stats
             deck = DeckClient(
                 spec.deck_host,

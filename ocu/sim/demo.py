@@ -1,0 +1,176 @@
+"""`nanonav demo`: the simulator and the OCU together, in real time, over the
+real sockets (CPX over TCP for the camera, cflib's udp:// for the radio).
+
+The OCU cannot tell the simulated drone from a real one: it runs the same
+`ocu.server.fly` as `nanonav fly`. Afterwards the run folder holds the OCU's
+logs (frames, pose, events, summary), a top view of the true and estimated
+paths, a latency breakdown and a one-screen summary.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import json
+import logging
+import math
+from dataclasses import asdict, dataclass
+from pathlib import Path
+from typing import Any
+
+from ocu.cpx import Frame, FrameFormat
+from ocu.detector import Detector
+from ocu.mission import MissionTimeouts
+from ocu.server import DroneSpec, FlightReport, fly
+from ocu.sim.oracle import OracleDetector, OracleErrors
+from ocu.sim.report import plot_latency, plot_topview
+from ocu.sim.runtime import SimConfig, SimOutcome, SimRuntime
+from ocu.sim.world import Scenario
+from ocu.telemetry import EventKind, RunLog, format_summary, load_jsonl
+
+log = logging.getLogger(__name__)
+
+#: After the mission ends, how long the simulator may take to settle on the floor.
+LANDING_GRACE_S = 5.0
+
+
+@dataclass
+class DemoResult:
+    folder: Path
+    outcome: SimOutcome
+    report: FlightReport
+    detector: str
+
+    @property
+    def ok(self) -> bool:
+        o = self.outcome
+        return self.report.completed and not o.collided and not o.crashed and o.landed
+
+
+def oracle_for(runtime: SimRuntime, errors: OracleErrors | None = None, seed: int = 0):
+    """The oracle detector that reads the simulated deck's truth of each frame."""
+    return OracleDetector(runtime.deck.boxes_for, errors or OracleErrors(), seed=seed)
+
+
+async def run_demo(
+    scenario: Scenario,
+    detector: Detector | None = None,
+    *,
+    k_vel: float = 1.5,
+    fmt: FrameFormat = FrameFormat.RAW,
+    seed: int = 0,
+    runs_root: Path = Path("runs"),
+    name: str = "demo",
+    timeouts: MissionTimeouts | None = None,
+) -> DemoResult:
+    """Flies the scenario with the simulator and the OCU in this process."""
+    config = SimConfig(
+        scenario=scenario,
+        fmt=fmt,
+        deck_port=0,  # free ports: a demo never collides with a running `nanonav sim`
+        radio_port=0,
+        seed=seed,
+        planner={"k_vel": k_vel},
+    )
+    runtime = SimRuntime(config)
+    await runtime.start()
+    try:
+        chosen = detector or oracle_for(runtime, seed=seed)
+
+        def capture_time(frame: Frame) -> float | None:
+            truth = runtime.deck.truth_for(frame.to_gray())
+            t0 = runtime.t0
+            return None if truth is None or t0 is None else t0 + truth.capture_s
+
+        host, port = runtime.deck_address
+        with RunLog.create(runs_root, name) as runlog:
+            folder = runlog.folder
+            flight = asyncio.ensure_future(
+                fly(
+                    [DroneSpec(host, port, runtime.radio_uri)],
+                    chosen,
+                    list(scenario.waypoints),
+                    runlog=runlog,
+                    timeouts=timeouts,
+                    capture_time=capture_time,
+                )
+            )
+            while not flight.done():
+                await asyncio.wait({flight}, timeout=0.1)
+                if runtime.outcome().crashed and not flight.done():
+                    # A real OCU would not know; the simulator does, and a
+                    # demo need not wait for the mission's flight timeout.
+                    runlog.event(EventKind.ERROR, "the simulated drone crashed", 0)
+                    flight.cancel()
+                    with contextlib.suppress(asyncio.CancelledError):
+                        await flight
+            report = flight.result() if not flight.cancelled() else FlightReport(folder=folder)
+            loop = asyncio.get_running_loop()
+            deadline = loop.time() + LANDING_GRACE_S
+            while not runtime.finished and loop.time() < deadline:
+                await asyncio.sleep(0.05)
+        outcome = runtime.outcome()
+        write_artifacts(folder, scenario, runtime, outcome, report, chosen.name)
+        return DemoResult(folder, outcome, report, chosen.name)
+    finally:
+        await runtime.stop()
+
+
+def write_artifacts(
+    folder: Path,
+    scenario: Scenario,
+    runtime: SimRuntime,
+    outcome: SimOutcome,
+    report: FlightReport,
+    detector: str,
+) -> None:
+    truth = [(s.truth.x, s.truth.y) for s in runtime.drone.history]
+    estimate = [(s.estimate.x, s.estimate.y) for s in runtime.drone.history]
+    hit = (outcome.collision.x, outcome.collision.y) if outcome.collision else None
+    plot_topview(
+        scenario,
+        truth,
+        estimate,
+        folder / "topview.png",
+        title=f"{scenario.name}: simulated flight ({detector} detector)",
+        collision=hit,
+    )
+    frames = load_jsonl(folder / "frames.jsonl") if (folder / "frames.jsonl").exists() else []
+    plot_latency(frames, folder / "latency.png")
+    (folder / "outcome.json").write_text(json.dumps(_jsonable(asdict(outcome)), indent=1))
+    (folder / "summary.txt").write_text(summary_text(scenario, outcome, report, detector) + "\n")
+
+
+def summary_text(
+    scenario: Scenario, outcome: SimOutcome, report: FlightReport, detector: str
+) -> str:
+    o = outcome
+    drone = report.drones[0] if report.drones else None
+    result = drone.result if drone else None
+    lines = [
+        f"scenario {scenario.name}: A={tuple(scenario.start[:2])} -> "
+        f"{' -> '.join(str(tuple(w)) for w in scenario.waypoints)}, detector {detector}",
+        "mission: "
+        + ("completed" if result and result.completed else f"ABORTED: {result and result.aborted}"),
+        f"reached the final waypoint: {'yes' if o.reached_final else 'NO'}; landed: "
+        f"{'yes' if o.landed else 'NO'}; collision: "
+        f"{f'YES (obstacle {o.collision.obstacle_id})' if o.collision else 'no'}"
+        f"{'; CRASHED: ' + str(o.crash_reason) if o.crashed else ''}",
+        f"completion {o.completion_s or 0:.2f} s, true path {o.path_length_m:.2f} m, "
+        f"final distance to B {o.final_distance_m:.3f} m, closest approach "
+        f"{o.min_clearance_m if math.isfinite(o.min_clearance_m) else float('nan'):.3f} m, "
+        f"estimate drift {o.estimate_error_m:.3f} m",
+    ]
+    if report.summary is not None:
+        lines.append(format_summary(report.summary))
+    return "\n".join(lines)
+
+
+def _jsonable(v: Any) -> Any:
+    if isinstance(v, dict):
+        return {k: _jsonable(x) for k, x in v.items()}
+    if isinstance(v, (list, tuple)):
+        return [_jsonable(x) for x in v]
+    if isinstance(v, float) and not math.isfinite(v):
+        return None
+    return v

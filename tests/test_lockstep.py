@@ -1,0 +1,76 @@
+"""Lockstep simulation and the paper's experiment: deterministic, faithful to
+the real-time socket mode, and reported beside the paper's numbers."""
+
+from __future__ import annotations
+
+import asyncio
+import dataclasses
+
+import pytest
+
+from ocu.protocol import ObstacleClass
+from ocu.sim import experiment as ex
+from ocu.sim.demo import run_demo
+from ocu.sim.lockstep import RunConfig, run_lockstep
+from ocu.sim.world import paper_scenario
+
+pytestmark = pytest.mark.unit
+
+LARGE = paper_scenario(ObstacleClass.LARGE)
+
+
+def test_same_seed_same_flight():
+    a = run_lockstep(RunConfig(scenario=LARGE, seed=3))
+    b = run_lockstep(RunConfig(scenario=LARGE, seed=3))
+    assert a.truth_path == b.truth_path and a.events == b.events
+    c = run_lockstep(RunConfig(scenario=LARGE, seed=4))
+    assert c.truth_path != a.truth_path  # the seed matters (drift, timing, noise)
+
+
+def test_empty_room_flies_straight_to_b():
+    empty = dataclasses.replace(LARGE, obstacles=())
+    out = run_lockstep(RunConfig(scenario=empty, seed=0))
+    assert out.success and not out.collided
+    assert 3.85 < out.path_m < 4.4  # straight, give or take drift and the landing
+    names = [name for _, name in out.events]
+    assert names.index("HOVERING") < names.index("FINAL_REACHED") < names.index("LANDED")
+
+
+def test_paper_large_obstacle_is_avoided():
+    out = run_lockstep(RunConfig(scenario=LARGE, k_vel=1.5, seed=0))
+    assert out.success and not out.collided
+    assert out.path_m > 4.3  # it went around
+    assert 4000 < out.completion_ms < 12000
+    assert out.frames > 40 and out.detections_sent == out.frames
+
+
+def test_experiment_table_sits_beside_the_papers():
+    records = ex.run_experiment(runs=2, k_values=(1.5,), classes=(ObstacleClass.LARGE,))
+    assert len(records) == 2 and {r.seed for r in records} == {0, 1}
+    cells = ex.summarize(records)
+    assert cells[0].runs == 2
+    table = ex.format_table(cells)
+    assert "6939" in table and "4.69" in table  # the paper's numbers for k_vel 1.5
+    assert f"{cells[0].successes}/2" in table
+
+
+def test_experiment_writes_results_and_plots(tmp_path):
+    records = ex.run_experiment(runs=1, k_values=(2.0,), classes=(ObstacleClass.SHORT,))
+    assert ex.save(records, tmp_path).exists()
+    (png,) = ex.plot_paths(records, tmp_path)
+    assert png.stat().st_size > 10_000
+
+
+@pytest.mark.integration
+@pytest.mark.timeout(120)
+def test_lockstep_and_real_time_agree_on_a_fixed_scenario(tmp_path):
+    """The same scenario flown over the real sockets in real time and in
+    lockstep: the same outcome, and close figures."""
+    lock = run_lockstep(RunConfig(scenario=LARGE, k_vel=1.5, seed=0))
+    real = asyncio.run(run_demo(LARGE, k_vel=1.5, seed=0, runs_root=tmp_path))
+    o = real.outcome
+    assert lock.success and real.ok
+    assert o.reached_final and o.landed and not o.collided
+    assert abs(o.path_length_m - lock.path_m) / lock.path_m < 0.15
+    assert abs(o.completion_s * 1000 - lock.completion_ms) / lock.completion_ms < 0.25
+    assert (real.folder / "topview.png").exists() and (real.folder / "latency.png").exists()
