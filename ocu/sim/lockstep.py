@@ -83,6 +83,7 @@ class Outcome:
     truth_path: list[tuple[float, float]] = field(default_factory=list)
     estimate_path: list[tuple[float, float]] = field(default_factory=list)
     events: list[tuple[int, str]] = field(default_factory=list)
+    sim_s: float = 0.0  # simulated time flown
     wall_s: float = 0.0
 
 
@@ -206,6 +207,7 @@ def run_lockstep(
         truth_path=truth_path,
         estimate_path=[(s.estimate.x, s.estimate.y) for s in drone.history],
         events=events,
+        sim_s=now_ms / 1000,
         wall_s=time.perf_counter() - wall0,
     )
 
