@@ -19,7 +19,7 @@ import random
 import time
 from collections.abc import AsyncIterator, Callable, Sequence
 from dataclasses import dataclass, field
-from typing import Literal
+from typing import Literal, TypeVar
 
 from .cpx import (
     CPXParser,
@@ -44,6 +44,8 @@ __all__ = [
 ]
 
 logger = logging.getLogger(__name__)
+
+_S = TypeVar("_S", bound="SingleClientServer")
 
 #: The deck's address in access-point mode and its CPX port (aideck-esp-firmware).
 DEFAULT_HOST = "192.168.4.1"
@@ -550,7 +552,90 @@ class StreamFault:
     action: Literal["cut", "stall"]  #: close the connection / go silent but stay open
 
 
-class FrameStreamer:
+class SingleClientServer:
+    """A TCP server that serves one client at a time, as the AI-deck's ESP32 does:
+    a second connection is accepted by the kernel but gets no data until the
+    first client disconnects. Subclasses implement ``_serve``."""
+
+    def __init__(self, host: str, port: int) -> None:
+        self.host = host
+        self.port = port
+        self.waiting = 0  #: connections accepted but not yet served
+        self.clients_served = 0  #: connections that got (or get) the stream
+        self.client_connected = False  #: a client is being served now
+        self.error: Exception | None = None  #: the last failure of _serve (ours, not the peer's)
+        self._lock = asyncio.Lock()
+        self._server: asyncio.Server | None = None
+        self._tasks: set[asyncio.Task[None]] = set()
+        self._closing = False
+
+    @property
+    def address(self) -> tuple[str, int]:
+        if self._server is None:
+            raise RuntimeError(f"{type(self).__name__} not started")
+        host, port = self._server.sockets[0].getsockname()[:2]
+        return host, port
+
+    async def start(self) -> tuple[str, int]:
+        """Listen (port 0 picks a free one); returns the bound address."""
+        if self._server is None:
+            self._server = await asyncio.start_server(self._handle, self.host, self.port)
+        return self.address
+
+    async def close(self) -> None:
+        self._closing = True
+        if self._server is not None:
+            self._server.close()
+            for task in list(self._tasks):
+                task.cancel()
+            for task in list(self._tasks):
+                with contextlib.suppress(asyncio.CancelledError):
+                    await task
+            await self._server.wait_closed()
+
+    async def __aenter__(self: _S) -> _S:
+        await self.start()
+        return self
+
+    async def __aexit__(self, *exc: object) -> None:
+        await self.close()
+
+    async def _handle(self, reader: asyncio.StreamReader, writer: asyncio.StreamWriter) -> None:
+        task = asyncio.current_task()
+        assert task is not None
+        self._tasks.add(task)
+        self.waiting += 1
+        index = -1
+        try:
+            async with self._lock:
+                self.waiting -= 1
+                index = self.clients_served
+                self.clients_served += 1
+                self.client_connected = True
+                try:
+                    await self._serve(reader, writer, index)
+                finally:
+                    self.client_connected = False
+        except (ConnectionError, OSError):
+            pass  # the client went away; the deck just waits for the next one
+        except asyncio.CancelledError:
+            pass  # close(); see DeckListener._handle
+        except Exception as exc:  # our own failure (e.g. a renderer): say so once
+            self.error = exc
+            logger.exception("%s: serving client %d failed", type(self).__name__, index)
+        finally:
+            writer.close()
+            with contextlib.suppress(Exception):
+                await writer.wait_closed()
+            self._tasks.discard(task)
+
+    async def _serve(
+        self, reader: asyncio.StreamReader, writer: asyncio.StreamWriter, index: int
+    ) -> None:
+        raise NotImplementedError
+
+
+class FrameStreamer(SingleClientServer):
     """A fake AI-deck: TCP server streaming pre-encoded frames (``encode_frame`` output).
 
     Like the deck's ESP32 it serves one client at a time: a second connection is
@@ -572,74 +657,21 @@ class FrameStreamer:
             raise ValueError("FrameStreamer needs at least one frame")
         if fps is not None and fps <= 0:
             raise ValueError("fps must be positive (or None for as fast as possible)")
+        super().__init__(host, port)
         self.frames = [bytes(f) for f in frames]
-        self.host = host
-        self.port = port
         self.fps = fps
         self.faults = list(faults)
         self.frames_sent = 0
-        self.connections_served = 0
-        self.waiting = 0  #: connections accepted but not yet served
         self._next_frame = 0
-        self._lock = asyncio.Lock()
-        self._server: asyncio.Server | None = None
-        self._tasks: set[asyncio.Task[None]] = set()
-        self._closing = False
 
     @property
-    def address(self) -> tuple[str, int]:
-        if self._server is None:
-            raise RuntimeError("streamer not started")
-        host, port = self._server.sockets[0].getsockname()[:2]
-        return host, port
-
-    async def start(self) -> None:
-        if self._server is None:
-            self._server = await asyncio.start_server(self._handle, self.host, self.port)
-
-    async def close(self) -> None:
-        self._closing = True
-        if self._server is not None:
-            self._server.close()
-            for task in list(self._tasks):
-                task.cancel()
-            for task in list(self._tasks):
-                with contextlib.suppress(asyncio.CancelledError):
-                    await task
-            await self._server.wait_closed()
-
-    async def __aenter__(self) -> FrameStreamer:
-        await self.start()
-        return self
-
-    async def __aexit__(self, *exc: object) -> None:
-        await self.close()
-
-    async def _handle(self, reader: asyncio.StreamReader, writer: asyncio.StreamWriter) -> None:
-        task = asyncio.current_task()
-        assert task is not None
-        self._tasks.add(task)
-        self.waiting += 1
-        try:
-            async with self._lock:
-                self.waiting -= 1
-                index = self.connections_served
-                self.connections_served += 1
-                fault = self.faults[index] if index < len(self.faults) else None
-                await self._serve(reader, writer, fault)
-        except (ConnectionError, OSError):
-            pass  # the client went away; the deck just waits for the next one
-        except asyncio.CancelledError:
-            pass  # close(); see DeckListener._handle
-        finally:
-            writer.close()
-            with contextlib.suppress(Exception):
-                await writer.wait_closed()
-            self._tasks.discard(task)
+    def connections_served(self) -> int:
+        return self.clients_served
 
     async def _serve(
-        self, reader: asyncio.StreamReader, writer: asyncio.StreamWriter, fault: StreamFault | None
+        self, reader: asyncio.StreamReader, writer: asyncio.StreamWriter, index: int
     ) -> None:
+        fault = self.faults[index] if index < len(self.faults) else None
         # The deck notices a client leaving; so does this stand-in, via EOF on its input.
         gone = asyncio.ensure_future(self._drain_input(reader))
         try:

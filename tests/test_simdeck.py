@@ -163,7 +163,7 @@ async def test_a_second_client_waits_until_the_first_leaves():
         first_frames = await collect(first, 0.5)
         second = DeckClient(*deck.address)
         second.start()
-        await wait_until(lambda: deck.stats.waiting == 1, what="the second client queued")
+        await wait_until(lambda: deck.waiting == 1, what="the second client queued")
         await asyncio.sleep(0.3)
         assert second.stats.frames_delivered == 0
         captured = deck.stats.frames_captured
@@ -171,7 +171,7 @@ async def test_a_second_client_waits_until_the_first_leaves():
         second_frames = await collect(second, 0.5)
         await second.close()
     assert first_frames and second_frames
-    assert deck.stats.clients_served == 2
+    assert deck.clients_served == 2
     assert deck.stats.frames_captured > captured
 
 

@@ -35,6 +35,7 @@ from typing import Any
 import numpy as np
 
 from ocu.cpx import IMAGE_HEADER_PACKET_LENGTH, LENGTH_PREFIX_SIZE, FrameFormat, encode_frame
+from ocu.deck import SingleClientServer
 from ocu.sim.timing import FrameSchedule, LinkTiming, ScheduledFrame
 
 logger = logging.getLogger(__name__)
@@ -138,8 +139,6 @@ class SimDeckStats:
     frames_captured: int = 0  # renders done (only while a client was connected)
     frames_sent: int = 0  # frames fully written to a client
     bytes_sent: int = 0
-    clients_served: int = 0  # connections that got the stream
-    waiting: int = 0  # connections accepted, waiting for the current client to leave
     late_writes: int = 0  # written more than LATE_TOLERANCE_S after their arrival time
     max_lateness_s: float = 0.0
     dropped_in_flight: int = 0  # captured, but the client left before their arrival
@@ -151,7 +150,7 @@ class _Outgoing:
     wire: bytes
 
 
-class SimDeck:
+class SimDeck(SingleClientServer):
     """A simulated AI-deck serving rendered frames (see the module docstring).
 
     ``render(t)`` gets the capture time (s, on ``clock``) and returns
@@ -192,8 +191,7 @@ class SimDeck:
             raise ValueError(f"jpeg_quality must be 1..100, got {jpeg_quality}")
         self.render = render
         self.timing = timing if timing is not None else LinkTiming.for_format(self.fmt)
-        self.host = host
-        self.port = port
+        super().__init__(host, port)
         self.jpeg_quality = jpeg_quality
         self.seed = seed
         self.clock = clock
@@ -202,50 +200,13 @@ class SimDeck:
         self.truth = TruthLog(truth_capacity)
         self.stats = SimDeckStats()
         self._encode = self._encode_jpeg if self.fmt == FrameFormat.JPEG else self._encode_raw
-        self._lock = asyncio.Lock()
-        self._server: asyncio.Server | None = None
-        self._tasks: set[asyncio.Task[None]] = set()
-        self._closing = False
-        self._connected = False
-        self.error: Exception | None = None  # the last failure of render() or encoding
 
     # -- lifecycle
 
     @property
-    def address(self) -> tuple[str, int]:
-        if self._server is None:
-            raise RuntimeError("SimDeck not started")
-        host, port = self._server.sockets[0].getsockname()[:2]
-        return host, port
-
-    @property
     def connected(self) -> bool:
         """Whether a client is being streamed to now."""
-        return self._connected
-
-    async def start(self) -> tuple[str, int]:
-        """Listen (port 0 picks a free one); returns the bound address."""
-        if self._server is None:
-            self._server = await asyncio.start_server(self._handle, self.host, self.port)
-        return self.address
-
-    async def close(self) -> None:
-        self._closing = True
-        if self._server is not None:
-            self._server.close()
-            for task in list(self._tasks):
-                task.cancel()
-            for task in list(self._tasks):
-                with contextlib.suppress(asyncio.CancelledError):
-                    await task
-            await self._server.wait_closed()
-
-    async def __aenter__(self) -> SimDeck:
-        await self.start()
-        return self
-
-    async def __aexit__(self, *exc: object) -> None:
-        await self.close()
+        return self.client_connected
 
     # -- the truth, for an oracle on the OCU side
 
@@ -290,35 +251,6 @@ class SimDeck:
         return wire, truth, key
 
     # -- serving (the ESP32's side)
-
-    async def _handle(self, reader: asyncio.StreamReader, writer: asyncio.StreamWriter) -> None:
-        task = asyncio.current_task()
-        assert task is not None
-        self._tasks.add(task)
-        self.stats.waiting += 1
-        index = -1
-        try:
-            async with self._lock:
-                self.stats.waiting -= 1
-                index = self.stats.clients_served
-                self.stats.clients_served += 1
-                self._connected = True
-                try:
-                    await self._serve(reader, writer, index)
-                finally:
-                    self._connected = False
-        except (ConnectionError, OSError):
-            pass  # the client went away; the deck waits for the next one
-        except asyncio.CancelledError:
-            pass  # close()
-        except Exception as exc:  # the renderer failed: our fault, say so once
-            self.error = exc
-            logger.exception("SimDeck: streaming to client %d failed", index)
-        finally:
-            writer.close()
-            with contextlib.suppress(Exception):
-                await writer.wait_closed()
-            self._tasks.discard(task)
 
     async def _serve(
         self, reader: asyncio.StreamReader, writer: asyncio.StreamWriter, index: int
