@@ -84,6 +84,11 @@ class DroneLink:
         self._task: asyncio.Task[None] | None = None
         self._failure: BaseException | None = None
 
+    @property
+    def failure(self) -> BaseException | None:
+        """The radio fault that ended the downlink, if any."""
+        return self._failure
+
     def start(self) -> None:
         if self._task is None:
             self._task = asyncio.get_running_loop().create_task(self._read())
@@ -281,8 +286,8 @@ class Mission:
                 await self.drone.wait_for(
                     answered, min(self.command_period_s, remaining), "confirmation"
                 )
-            if self.drone._failure is not None:
-                raise MissionError("radio link failed") from self.drone._failure
+            if self.drone.failure is not None:
+                raise MissionError("radio link failed") from self.drone.failure
             s = self.drone.status.state
             if s is not None and answered(s):
                 break
