@@ -14,23 +14,13 @@ import os
 import platform
 import statistics
 import time
-from pathlib import Path
 
 import cv2
+from machine import cpu_model
 
 from ocu.protocol import ObstacleClass
 from ocu.sim.lockstep import RunConfig, run_lockstep
 from ocu.sim.world import paper_scenario
-
-
-def cpu_model() -> str:
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
-                return line.split(":", 1)[1].strip()
-    except OSError:
-        pass
-    return platform.processor() or platform.machine()
 
 
 def main() -> None:

@@ -17,22 +17,12 @@ import os
 import platform
 import statistics
 import time
-from pathlib import Path
 
 import cv2
+from machine import cpu_model
 
 from ocu.sim.camera import Camera, CameraConfig, CameraPose
 from ocu.sim.world import load_scenario
-
-
-def cpu_model() -> str:
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
-                return line.split(":", 1)[1].strip()
-    except OSError:
-        pass
-    return platform.processor() or "unknown CPU"
 
 
 def flight_path(n: int) -> list[tuple[CameraPose, float]]:

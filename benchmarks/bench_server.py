@@ -15,9 +15,6 @@ from __future__ import annotations
 
 import argparse
 import asyncio
-import contextlib
-import os
-import platform
 import statistics
 import sys
 import tempfile
@@ -25,6 +22,7 @@ import time
 from pathlib import Path
 
 import numpy as np
+from machine import describe
 
 from ocu.cpx import FrameFormat, encode_frame
 from ocu.deck import DeckClient, FrameStreamer
@@ -32,19 +30,6 @@ from ocu.detector import FakeDetector
 from ocu.pipeline import DronePipeline
 from ocu.radio import MemoryLink
 from ocu.telemetry import RunLog, load_jsonl
-
-
-def machine() -> str:
-    model = platform.processor() or platform.machine()
-    with contextlib.suppress(OSError):
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
-                model = line.split(":", 1)[1].strip()
-                break
-    return (
-        f"{model}, {os.cpu_count()} CPUs, Python {platform.python_version()}, "
-        f"{platform.system()} {platform.release()}"
-    )
 
 
 def raw_frames(n: int = 8) -> list[bytes]:
@@ -109,7 +94,7 @@ def main() -> int:
     parser.add_argument("--seconds", type=float, default=10.0)
     parser.add_argument("--runs", type=int, default=3)
     args = parser.parse_args()
-    print(f"machine: {machine()}")
+    print(f"machine: {describe()}")
 
     p50s, p99s, maxes, waits = [], [], [], []
     for _ in range(args.runs):
