@@ -105,3 +105,28 @@ def test_parse_waypoints_and_addresses():
     assert parse_host_port("aideck-1234") == ("aideck-1234", 5000)
     with pytest.raises(ValueError):
         parse_host_port("host:99999")
+
+
+async def test_one_process_flies_two_drones_at_once(tmp_path):
+    async with (
+        simulated_drone() as (app_a, peer_a),
+        simulated_drone() as (app_b, peer_b),
+        FrameStreamer(gray_frames(), fps=8.0) as deck_a,
+        FrameStreamer(gray_frames(), fps=8.0) as deck_b,
+    ):
+        with RunLog(tmp_path / "two") as runlog:
+            report = await fly(
+                [
+                    DroneSpec(*deck_a.address, peer_a.uri),
+                    DroneSpec(*deck_b.address, peer_b.uri),
+                ],
+                FakeDetector([]),
+                [(0.4, 0.0)],
+                runlog=runlog,
+                timeouts=TIMEOUTS,
+            )
+    assert report.completed
+    assert app_a.sm.state == State.GROUND and app_b.sm.state == State.GROUND
+    assert all(d.pipeline.processed > 3 for d in report.drones)
+    frames = load_jsonl(tmp_path / "two" / "frames.jsonl")
+    assert {f["drone_id"] for f in frames} == {0, 1}
