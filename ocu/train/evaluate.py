@@ -1,0 +1,387 @@
+"""``nanonav eval``: COCO mAP of the detector on a COCO folder, RAW and JPEG frames.
+
+Metrics (spec/detector.md, the paper's Sec. III-C):
+
+- COCO mAP@.5:.95 and mAP@.5 for one generic "obstacle" class (all classes
+  merged, the paper's headline figure) and per class; all detections, up to
+  100 per image, go in (as TF's evaluator does);
+- recall at score 0.5: the share of frames with an obstacle whose top-1
+  detection above 0.5 (Algorithm 1, what the planner gets) overlaps a true
+  box with IoU >= 0.5, whatever the class; and the share of obstacle-free
+  frames that still yield such a detection (false alarms);
+- window mAP: mAP@.5 (generic) over each run of ``window`` consecutive frames
+  of an ordered sequence (image id order), averaged over the windows, with a
+  plot ``window_map.png`` of the per-window values.
+
+Each metric is computed on the RAW frames and on JPEG-degraded ones (encoded
+at the deck's quality and decoded as the OCU decodes a JPEG stream).
+COCO scoring is pycocotools (or faster-coco-eval, same API, if pycocotools
+is missing); ``loadRes`` raises on an empty list, so that case is scored 0.
+"""
+
+from __future__ import annotations
+
+import argparse
+import contextlib
+import copy
+import io
+import json
+import math
+import sys
+import time
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import cv2
+import numpy as np
+
+__all__ = [
+    "CocoScores",
+    "cli",
+    "coco_map",
+    "detect_all",
+    "evaluate_folder",
+    "get_args_parser",
+    "jpeg_degrade",
+    "main",
+    "merge_classes",
+    "plot_window_map",
+    "recall_at_threshold",
+    "window_map",
+]
+
+#: The AI deck's JPEG quality setting in Bitcraze's streamer example.
+DEFAULT_JPEG_QUALITY = 80
+#: The paper's window: 10 consecutive frames.
+DEFAULT_WINDOW = 10
+GENERIC_CATEGORY = {"id": 1, "name": "obstacle", "supercategory": "obstacle"}
+
+
+def _coco_api() -> tuple[Any, Any]:
+    try:
+        from pycocotools.coco import COCO
+        from pycocotools.cocoeval import COCOeval
+    except ImportError:  # same API, ~8x faster
+        from faster_coco_eval import COCO  # type: ignore
+        from faster_coco_eval import COCOeval_faster as COCOeval
+    return COCO, COCOeval
+
+
+def _coco_from_dict(d: dict[str, Any]) -> Any:
+    COCO, _ = _coco_api()
+    with contextlib.redirect_stdout(io.StringIO()):
+        coco = COCO()
+        coco.dataset = copy.deepcopy(d)
+        coco.dataset.setdefault("info", {})
+        coco.dataset.setdefault("licenses", [])
+        coco.createIndex()
+    return coco
+
+
+def merge_classes(
+    gt: dict[str, Any], dets: Sequence[dict[str, Any]]
+) -> tuple[dict[str, Any], list[dict[str, Any]]]:
+    """GT and detections with every category mapped to one generic obstacle."""
+    g = dict(gt)
+    g["annotations"] = [{**a, "category_id": 1} for a in gt["annotations"]]
+    g["categories"] = [GENERIC_CATEGORY]
+    return g, [{**d, "category_id": 1} for d in dets]
+
+
+@dataclass
+class CocoScores:
+    """AP in [0, 1]; NaN where there is no ground truth to score against."""
+
+    map: float  # mAP@.5:.95
+    map50: float
+    map75: float
+    per_class: dict[str, float] = field(default_factory=dict)  # name -> mAP@.5:.95
+    per_class_50: dict[str, float] = field(default_factory=dict)
+
+
+def coco_map(
+    gt: dict[str, Any], dets: Sequence[dict[str, Any]], image_ids: Sequence[int] | None = None
+) -> CocoScores:
+    """COCO AP of ``dets`` (COCO result dicts) against ``gt`` (a COCO dict),
+    over ``image_ids`` (all images by default), maxDets 100."""
+    _, COCOeval = _coco_api()
+    ids = sorted(image_ids) if image_ids is not None else sorted(i["id"] for i in gt["images"])
+    idset = set(ids)
+    cats = sorted(gt["categories"], key=lambda c: c["id"])
+    has_gt = any(a["image_id"] in idset and not a.get("iscrowd", 0) for a in gt["annotations"])
+    if not has_gt:
+        nan = math.nan
+        return CocoScores(
+            nan, nan, nan, {c["name"]: nan for c in cats}, {c["name"]: nan for c in cats}
+        )
+    dets = [d for d in dets if d["image_id"] in idset]
+    if not dets:
+        # COCO.loadRes raises on an empty list; with ground truth to find and
+        # nothing found, every AP is 0.
+        zero = {c["name"]: 0.0 for c in cats}
+        return CocoScores(0.0, 0.0, 0.0, dict(zero), dict(zero))
+    coco_gt = _coco_from_dict(gt)
+    with contextlib.redirect_stdout(io.StringIO()):
+        coco_dt = coco_gt.loadRes(copy.deepcopy(list(dets)))
+        ev = COCOeval(coco_gt, coco_dt, "bbox")
+        ev.params.imgIds = ids
+        ev.evaluate()
+        ev.accumulate()
+        ev.summarize()
+    prec = ev.eval["precision"]  # (T IoU, R recall, K cat, A area, M maxDets)
+    per_class, per_class_50 = {}, {}
+    for k, cat in enumerate(cats):
+        p = prec[:, :, k, 0, -1]
+        per_class[cat["name"]] = float(p[p > -1].mean()) if (p > -1).any() else math.nan
+        p50 = prec[0, :, k, 0, -1]
+        per_class_50[cat["name"]] = float(p50[p50 > -1].mean()) if (p50 > -1).any() else math.nan
+    s = ev.stats
+
+    def fix(v: float) -> float:
+        return math.nan if v < 0 else float(v)
+
+    return CocoScores(fix(s[0]), fix(s[1]), fix(s[2]), per_class, per_class_50)
+
+
+def _iou(a: Sequence[float], b: Sequence[float]) -> float:
+    """IoU of two xyxy boxes."""
+    iw = max(0.0, min(a[2], b[2]) - max(a[0], b[0]))
+    ih = max(0.0, min(a[3], b[3]) - max(a[1], b[1]))
+    inter = iw * ih
+    union = (a[2] - a[0]) * (a[3] - a[1]) + (b[2] - b[0]) * (b[3] - b[1]) - inter
+    return inter / union if union > 0 else 0.0
+
+
+def recall_at_threshold(
+    gt: dict[str, Any],
+    dets: Sequence[dict[str, Any]],
+    threshold: float = 0.5,
+    iou: float = 0.5,
+) -> dict[str, float]:
+    """Algorithm 1's view: per frame, the single best detection above
+    ``threshold``. ``recall``: frames with an obstacle whose top-1 hits one
+    (IoU >= ``iou``, any class); ``false_alarm``: obstacle-free frames with a
+    top-1 at all; ``class_accuracy``: hits whose class is right."""
+    by_img: dict[int, list[dict]] = {}
+    for a in gt["annotations"]:
+        if not a.get("iscrowd", 0):
+            by_img.setdefault(a["image_id"], []).append(a)
+    best: dict[int, dict] = {}
+    for d in dets:
+        if threshold < d["score"] <= 1 and (
+            d["image_id"] not in best or d["score"] > best[d["image_id"]]["score"]
+        ):
+            best[d["image_id"]] = d
+    pos = hits = right = neg = alarms = 0
+    for img in gt["images"]:
+        anns = by_img.get(img["id"], [])
+        top = best.get(img["id"])
+        if not anns:
+            neg += 1
+            alarms += top is not None
+            continue
+        pos += 1
+        if top is None:
+            continue
+        tb = _xyxy(top["bbox"])
+        matches = [a for a in anns if _iou(tb, _xyxy(a["bbox"])) >= iou]
+        if matches:
+            hits += 1
+            right += any(a["category_id"] == top["category_id"] for a in matches)
+    return {
+        "recall": hits / pos if pos else math.nan,
+        "false_alarm": alarms / neg if neg else math.nan,
+        "class_accuracy": right / hits if hits else math.nan,
+        "positives": pos,
+        "negatives": neg,
+    }
+
+
+def _xyxy(b: Sequence[float]) -> tuple[float, float, float, float]:
+    return (b[0], b[1], b[0] + b[2], b[1] + b[3])
+
+
+def window_map(
+    gt: dict[str, Any], dets: Sequence[dict[str, Any]], window: int = DEFAULT_WINDOW
+) -> tuple[float, list[float]]:
+    """The paper's window mAP: mAP@.5 of the generic class over each ``window``
+    consecutive frames (by image id), then the mean over the windows.
+    Windows without any obstacle have no AP and are left out of the mean
+    (NaN in the per-window list)."""
+    g, d = merge_classes(gt, dets)
+    ids = sorted(i["id"] for i in g["images"])
+    if len(ids) < window:
+        window = len(ids)
+    per_window = [coco_map(g, d, ids[s : s + window]).map50 for s in range(len(ids) - window + 1)]
+    valid = [v for v in per_window if not math.isnan(v)]
+    return (float(np.mean(valid)) if valid else math.nan), per_window
+
+
+def plot_window_map(per_window: Sequence[float], path: str | Path, title: str = "") -> Path:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(8, 3))
+    x = np.arange(len(per_window))
+    y = np.array(per_window, dtype=float) * 100
+    ax.plot(x, y, lw=1.2)
+    valid = y[~np.isnan(y)]
+    if valid.size:
+        ax.axhline(valid.mean(), color="k", ls="--", lw=0.8, label=f"mean {valid.mean():.1f}")
+        ax.legend(loc="lower right")
+    ax.set_xlabel("window start (frame)")
+    ax.set_ylabel("mAP@0.5 (%)")
+    ax.set_ylim(0, 105)
+    ax.set_title(title or "window mAP")
+    fig.tight_layout()
+    path = Path(path)
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+    return path
+
+
+def jpeg_degrade(gray: np.ndarray, quality: int = DEFAULT_JPEG_QUALITY) -> np.ndarray:
+    """The frame as the OCU sees it from a JPEG stream: encoded on the deck,
+    decoded to grey (``Frame.to_gray``)."""
+    ok, buf = cv2.imencode(".jpg", gray, [cv2.IMWRITE_JPEG_QUALITY, int(quality)])
+    if not ok:
+        raise RuntimeError("JPEG encoding failed")
+    return cv2.imdecode(buf, cv2.IMREAD_GRAYSCALE)
+
+
+def detect_all(
+    detect: Callable[[np.ndarray], Sequence[Any]],
+    gt: dict[str, Any],
+    image_root: Path,
+    degrade: Callable[[np.ndarray], np.ndarray] | None = None,
+) -> tuple[list[dict[str, Any]], float]:
+    """COCO result dicts of ``detect`` (a ``Detector.detect``) on every image,
+    and the mean seconds per ``detect`` call."""
+    from ocu.train.data import load_gray
+
+    out: list[dict[str, Any]] = []
+    spent = 0.0
+    for img in gt["images"]:
+        gray = load_gray(image_root / img["file_name"])
+        if degrade is not None:
+            gray = degrade(gray)
+        t0 = time.perf_counter()
+        boxes = detect(gray)
+        spent += time.perf_counter() - t0
+        for b in boxes:
+            out.append(
+                {
+                    "image_id": img["id"],
+                    "category_id": int(b.class_id) + 1,
+                    "bbox": [b.xm, b.ym, b.xM - b.xm, b.yM - b.ym],
+                    "score": float(b.score),
+                }
+            )
+    return out, spent / max(1, len(gt["images"]))
+
+
+def _scores(gt: dict[str, Any], dets: list[dict[str, Any]], window: int) -> dict[str, Any]:
+    per_class = coco_map(gt, dets)
+    generic = coco_map(*merge_classes(gt, dets))
+    wmap, per_window = window_map(gt, dets, window)
+    return {
+        "generic": {"map": generic.map, "map50": generic.map50, "map75": generic.map75},
+        "per_class_map": per_class.per_class,
+        "per_class_map50": per_class.per_class_50,
+        "mean_class_map": per_class.map,
+        "recall_at_0.5": recall_at_threshold(gt, dets),
+        "window_map50": wmap,
+        "_per_window": per_window,
+    }
+
+
+def evaluate_folder(
+    model: str | Path,
+    data: str | Path,
+    jpeg_quality: int = DEFAULT_JPEG_QUALITY,
+    window: int = DEFAULT_WINDOW,
+    out_dir: str | Path | None = None,
+) -> dict[str, Any]:
+    """Every metric on RAW and JPEG frames of a COCO folder, for an ONNX model
+    (served by ``OnnxDetector``, as on the OCU)."""
+    from ocu.detector import OnnxDetector
+    from ocu.train.data import annotations_path
+
+    ann = annotations_path(data)
+    gt = json.loads(ann.read_text())
+    root = ann.parent / gt.get("info", {}).get("image_root", "images")
+    det = OnnxDetector(model)
+    report: dict[str, Any] = {
+        "model": Path(model).name,
+        "data": str(data),
+        "images": len(gt["images"]),
+        "annotations": len(gt["annotations"]),
+        "jpeg_quality": jpeg_quality,
+        "window": window,
+    }
+    for mode, degrade in (("raw", None), ("jpeg", lambda g: jpeg_degrade(g, jpeg_quality))):
+        dets, s_per_frame = detect_all(det.detect, gt, root, degrade)
+        scores = _scores(gt, dets, window)
+        per_window = scores.pop("_per_window")
+        scores["detect_ms_per_frame"] = s_per_frame * 1000
+        report[mode] = scores
+        if out_dir is not None:
+            out = Path(out_dir)
+            out.mkdir(parents=True, exist_ok=True)
+            (out / f"detections_{mode}.json").write_text(json.dumps(dets) + "\n")
+            name = "window_map.png" if mode == "raw" else f"window_map_{mode}.png"
+            plot_window_map(per_window, out / name, f"window mAP@0.5 ({mode}, {window} frames)")
+    return report
+
+
+def _pct(v: float) -> str:
+    return "  n/a" if v is None or (isinstance(v, float) and math.isnan(v)) else f"{100 * v:5.1f}"
+
+
+def format_report(r: dict[str, Any]) -> str:
+    lines = [f"{r['model']} on {r['data']}: {r['images']} images, {r['annotations']} boxes"]
+    for mode in ("raw", "jpeg"):
+        s = r[mode]
+        g = s["generic"]
+        rc = s["recall_at_0.5"]
+        lines.append(
+            f"  {mode:4s} generic mAP@.5:.95 {_pct(g['map'])}  mAP@.5 {_pct(g['map50'])}  "
+            f"mAP@.75 {_pct(g['map75'])}  window mAP@.5 {_pct(s['window_map50'])}  "
+            f"recall@0.5 {_pct(rc['recall'])}  false alarms {_pct(rc['false_alarm'])}  "
+            f"({s['detect_ms_per_frame']:.1f} ms/frame)"
+        )
+        per = "  ".join(f"{k} {_pct(v)}" for k, v in s["per_class_map"].items())
+        lines.append(f"       per class mAP@.5:.95: {per}  (mean {_pct(s['mean_class_map'])})")
+    return "\n".join(lines)
+
+
+def get_args_parser(add_help: bool = True) -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(
+        description="COCO mAP of the detector on a COCO folder", add_help=add_help
+    )
+    p.add_argument("data", help="COCO folder (or its annotations.json)")
+    p.add_argument("--model", default="ocu/models/detector.onnx")
+    p.add_argument("--jpeg-quality", type=int, default=DEFAULT_JPEG_QUALITY)
+    p.add_argument("--window", type=int, default=DEFAULT_WINDOW)
+    p.add_argument("--out-dir", default=None, help="write metrics.json, detections, plots here")
+    return p
+
+
+def main(args: argparse.Namespace) -> int:
+    report = evaluate_folder(args.model, args.data, args.jpeg_quality, args.window, args.out_dir)
+    print(format_report(report))
+    if args.out_dir:
+        (Path(args.out_dir) / "metrics.json").write_text(json.dumps(report, indent=1) + "\n")
+    return 0
+
+
+def cli(argv: list[str] | None = None) -> int:
+    return main(get_args_parser().parse_args(argv))
+
+
+if __name__ == "__main__":
+    sys.exit(cli())
