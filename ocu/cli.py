@@ -336,6 +336,9 @@ def build_parser() -> argparse.ArgumentParser:
     ds.add_argument("--workers", type=int, default=1, help="rendering processes (1)")
     ds.set_defaults(func=_cmd_dataset)
 
+    for name, (_, help_text) in DELEGATED.items():
+        sub.add_parser(name, help=help_text, add_help=False)
+
     fly = sub.add_parser(
         "fly",
         help="fly real (or simulated) drones: the offloading server and mission control",
@@ -391,7 +394,33 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
+#: Commands whose own parsers live with the detector's training code; they
+#: import PyTorch, so they are only loaded when asked for.
+DELEGATED = {
+    "train": ("ocu.train.train", "train the obstacle detector (PyTorch; the [train] extra)"),
+    "export": ("ocu.train.export", "export a trained checkpoint to the OCU's ONNX model"),
+    "eval": ("ocu.train.evaluate", "COCO mAP, recall and window mAP of a model on a dataset"),
+    "record": ("ocu.train.record", "save frames from a live deck stream for labelling"),
+}
+
+
+def _delegate(name: str, argv: list[str]) -> int:
+    import importlib
+
+    module_name, _ = DELEGATED[name]
+    try:
+        module = importlib.import_module(module_name)
+    except ImportError as exc:
+        print(f"nanonav {name}: {exc}; install the training extra: pip install -e '.[train]'")
+        return 2
+    sys.argv[0] = f"nanonav {name}"
+    return int(module.cli(argv))
+
+
 def main(argv: list[str] | None = None) -> int:
+    argv = sys.argv[1:] if argv is None else list(argv)
+    if argv and argv[0] in DELEGATED:
+        return _delegate(argv[0], argv[1:])
     parser = build_parser()
     args = parser.parse_args(argv)
     if not getattr(args, "func", None):
