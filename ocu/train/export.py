@@ -14,6 +14,7 @@ from __future__ import annotations
 import argparse
 import json
 import sys
+import warnings
 from pathlib import Path
 from typing import Any
 
@@ -60,16 +61,20 @@ def export_onnx(model: NanoSSD, path: str | Path, metadata: dict[str, str] | Non
     # mode) wrapper's model back to training.
     wrapper = _ContractWrapper(model).eval()
     dummy = torch.zeros(1, 1, cfg.input_height, cfg.input_width)
-    torch.onnx.export(
-        wrapper,
-        (dummy,),
-        str(path),
-        dynamo=False,
-        opset_version=OPSET,
-        input_names=["image"],
-        output_names=["cls_logits", "bbox_regression"],
-        do_constant_folding=True,
-    )
+    with warnings.catch_warnings():
+        # The legacy exporter is chosen on purpose (spec: the dynamo exporter
+        # fails on this graph's predecessors); its deprecation notices are noise.
+        warnings.simplefilter("ignore", DeprecationWarning)
+        torch.onnx.export(
+            wrapper,
+            (dummy,),
+            str(path),
+            dynamo=False,
+            opset_version=OPSET,
+            input_names=["image"],
+            output_names=["cls_logits", "bbox_regression"],
+            do_constant_folding=True,
+        )
     model.train(was_training)
     proto = onnx.load(str(path))
     # The anchors do not depend on the input, and the tracer refuses an output
