@@ -197,3 +197,13 @@ async def test_record_writes_pngs_and_an_empty_coco_file(tmp_path) -> None:
     ds = CocoFolder(path)
     gray, item = ds.raw(1)
     assert gray.shape == (244, 324) and int(gray[0, 0]) == 2 and len(item.boxes) == 0
+
+
+def test_record_cli_splits_a_folder(tmp_path, capsys) -> None:
+    from ocu.train.record import cli
+
+    gt = _gt([[(1, [10, 10, 20, 20])] for _ in range(10)])
+    (tmp_path / "annotations.json").write_text(json.dumps(gt))
+    assert cli(["--split", str(tmp_path), "--seed", "1"]) == 0
+    assert "train: 8 images" in capsys.readouterr().out
+    assert cli([]) == 2

@@ -146,22 +146,26 @@ def split_coco(
 
 def get_args_parser(add_help: bool = True) -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(
-        description="Record AI-deck frames / split a COCO folder", add_help=add_help
+        description="Save live AI-deck frames as PNGs + an empty COCO file for labelling "
+        "(or, with --split, split a labelled COCO folder 80/10/10)",
+        add_help=add_help,
     )
-    sub = p.add_subparsers(dest="action", required=True)
-    r = sub.add_parser("record", help="save live deck frames as PNGs + an empty COCO file")
-    r.add_argument("out_dir")
-    r.add_argument("--host", default=None, help="deck address (DeckClient's default)")
-    r.add_argument("--port", type=int, default=None)
-    r.add_argument("--frames", type=int, default=1000, help="stop after this many saved")
-    r.add_argument("--every", type=int, default=1, help="keep every n-th frame")
-    r.add_argument("--duration", type=float, default=None, help="stop after this many s")
-    r.add_argument("--prefix", default="deck")
-    r.add_argument("--bayer", action="store_true", help="the camera is the colour module")
-    s = sub.add_parser("split", help="80/10/10 split of a labelled COCO folder")
-    s.add_argument("data", help="COCO folder (or its annotations.json)")
-    s.add_argument("--seed", type=int, default=0)
-    s.add_argument("--fractions", type=float, nargs=3, default=[0.8, 0.1, 0.1])
+    p.add_argument("out_dir", nargs="?", help="where to record (images/ + annotations.json)")
+    p.add_argument("--host", default=None, help="deck address (DeckClient's default)")
+    p.add_argument("--port", type=int, default=None)
+    p.add_argument("--frames", type=int, default=1000, help="stop after this many saved")
+    p.add_argument("--every", type=int, default=1, help="keep every n-th frame")
+    p.add_argument("--duration", type=float, default=None, help="stop after this many s")
+    p.add_argument("--prefix", default="deck")
+    p.add_argument("--bayer", action="store_true", help="the camera is the colour module")
+    p.add_argument(
+        "--split",
+        metavar="DATA",
+        default=None,
+        help="instead of recording: split this labelled COCO folder",
+    )
+    p.add_argument("--seed", type=int, default=0, help="--split's shuffle seed")
+    p.add_argument("--fractions", type=float, nargs=3, default=[0.8, 0.1, 0.1])
     return p
 
 
@@ -180,11 +184,14 @@ async def _record(args: argparse.Namespace) -> Path:
 
 
 def main(args: argparse.Namespace) -> int:
-    if args.action == "split":
-        for split, path in split_coco(args.data, args.seed, tuple(args.fractions)).items():
+    if args.split:
+        for split, path in split_coco(args.split, args.seed, tuple(args.fractions)).items():
             n = len(json.loads(path.read_text())["images"])
             print(f"{split}: {n} images -> {path}")
         return 0
+    if not args.out_dir:
+        print("error: give OUT_DIR to record into (or --split DATA)", file=sys.stderr)
+        return 2
     try:
         path = asyncio.run(_record(args))
     except KeyboardInterrupt:
