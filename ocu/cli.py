@@ -176,6 +176,11 @@ def _cmd_experiment(args: argparse.Namespace) -> int:
 def _cmd_dataset(args: argparse.Namespace) -> int:
     from ocu.sim import dataset
 
+    if args.flights:
+        from ocu.sim.flightset import record_flights
+
+        print(record_flights(args.out, runs=args.flights))
+        return 0
     if args.splits:
         paths = dataset.make_splits(args.out, args.n, args.seed, workers=args.workers)
         print("\n".join(f"{split}: {path}" for split, path in paths.items()))
@@ -334,6 +339,14 @@ def build_parser() -> argparse.ArgumentParser:
     ds.add_argument("--split", default="train", help="split name for one split (train)")
     ds.add_argument("--splits", action="store_true", help="write train/val/test 80/10/10")
     ds.add_argument("--workers", type=int, default=1, help="rendering processes (1)")
+    ds.add_argument(
+        "--flights",
+        type=int,
+        default=0,
+        metavar="RUNS",
+        help="instead: the frames of RUNS simulated flights per (class, k_vel) of the paper's "
+        "experiment, in flight order (for flight mAP and window mAP)",
+    )
     ds.set_defaults(func=_cmd_dataset)
 
     for name, (_, help_text) in DELEGATED.items():

@@ -26,7 +26,7 @@ from ocu.firmware import Event, PlannerConfig, State, StateMachine
 from ocu.onboard import TICK_MS, OnboardApp
 from ocu.pipeline import to_message
 from ocu.protocol import Command, CommandKind, waypoint_chunks
-from ocu.sim.camera import Camera, CameraConfig, CameraPose
+from ocu.sim.camera import Camera, CameraConfig, CameraPose, Render
 from ocu.sim.drone import DroneParams, SimDrone
 from ocu.sim.oracle import PERFECT, OracleDetector, OracleErrors
 from ocu.sim.timing import FrameSchedule, LinkTiming
@@ -91,8 +91,10 @@ def run_lockstep(
     cfg: RunConfig,
     detector: Detector | None = None,
     progress: Callable[[float], None] | None = None,
+    on_frame: Callable[[Render], None] | None = None,
 ) -> Outcome:
-    """Flies cfg.scenario once on the simulated clock."""
+    """Flies cfg.scenario once on the simulated clock; on_frame sees every
+    rendered frame (image and truth boxes), e.g. to record a flight data set."""
     import time
 
     wall0 = time.perf_counter()
@@ -151,6 +153,8 @@ def run_lockstep(
                 yaw_rate_dps=drone.yaw_rate,
             )
             frames += 1
+            if on_frame is not None:
+                on_frame(rendered)
             if detector is None:
                 dets = oracle.from_truth(rendered.boxes, w, h)
             else:
