@@ -33,20 +33,11 @@ from pathlib import Path
 
 import numpy as np
 import torch
+from machine import cpu_model
 
 from ocu.detector import OnnxDetector
 from ocu.train.model import ModelConfig, build_model, postprocess
 from ocu.train.presets import normalise
-
-
-def _cpu_name() -> str:
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
-                return line.split(":", 1)[1].strip()
-    except OSError:
-        pass
-    return platform.processor() or platform.machine()
 
 
 def _frames(data: str | None, n: int, h: int, w: int) -> list[np.ndarray]:
@@ -105,7 +96,7 @@ def main(argv: list[str] | None = None) -> int:
         return postprocess(cls_logits, deltas, model.anchors, (h, w))
 
     print(
-        f"machine: {_cpu_name()}, {os.cpu_count()} logical CPUs, {platform.system()} "
+        f"machine: {cpu_model()}, {os.cpu_count()} logical CPUs, {platform.system()} "
         f"{platform.release()}; onnxruntime {__import__('onnxruntime').__version__}, "
         f"torch {torch.__version__}, {args.threads} threads"
     )
