@@ -26,13 +26,14 @@ def _format(name: str):
     return FrameFormat.JPEG if name == "jpeg" else FrameFormat.RAW
 
 
-def _detector(choice: str, runtime=None):
-    """'auto' (the shipped model if present, else the oracle), 'oracle', or a path."""
+def _detector(choice: str):
+    """'oracle' (None: the caller builds it where the truth is), 'model' (the
+    shipped ONNX model), or the path of an ONNX model."""
     from ocu.detector import OnnxDetector
 
-    if choice == "oracle" or (choice == "auto" and not DEFAULT_MODEL.exists()):
-        return None  # the caller builds the oracle where the truth is
-    return OnnxDetector(DEFAULT_MODEL if choice == "auto" else Path(choice))
+    if choice == "oracle":
+        return None
+    return OnnxDetector(DEFAULT_MODEL if choice == "model" else Path(choice))
 
 
 def _cmd_demo(args: argparse.Namespace) -> int:
@@ -274,8 +275,9 @@ def build_parser() -> argparse.ArgumentParser:
     )
     demo.add_argument(
         "--detector",
-        default="auto",
-        help="'auto' (the shipped model, else the oracle), 'oracle', or an ONNX file",
+        default="oracle",
+        help="'oracle' (the renderer's truth; the default until the shipped model meets its "
+        "accuracy targets), 'model' (the shipped ONNX model), or an ONNX file",
     )
     demo.add_argument("--format", choices=["raw", "jpeg"], default="raw", help="deck stream")
     demo.add_argument("--k-vel", type=float, default=1.5, help="repulsion strength (1.5)")
@@ -319,7 +321,11 @@ def build_parser() -> argparse.ArgumentParser:
     exp.add_argument("name", choices=["paper"], help="the experiment")
     exp.add_argument("--runs", type=int, default=5, help="runs per cell (5)")
     exp.add_argument("--format", choices=["raw", "jpeg"], default="raw", help="link timing")
-    exp.add_argument("--detector", default="auto", help="'auto', 'oracle', or an ONNX model file")
+    exp.add_argument(
+        "--detector",
+        default="oracle",
+        help="'oracle' (default), 'model' (the shipped ONNX model), or an ONNX model file",
+    )
     exp.add_argument("--oracle-noise", type=float, default=0.0, help="oracle box jitter, px")
     exp.add_argument("--oracle-miss", type=float, default=0.0, help="oracle miss rate, 0..1")
     exp.add_argument("--seed", type=int, default=0, help="first run's seed (0)")
