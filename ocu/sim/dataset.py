@@ -564,15 +564,26 @@ def generate(
         images.append(image)
         for a in r["annotations"]:
             annotations.append({"id": len(annotations) + 1, "image_id": k + 1, **a})
+    info = {
+        "description": "nanonav synthetic AI-deck obstacle frames (ocu.sim.dataset)",
+        "version": _FORMAT_VERSION,
+        "split": split_name,
+        "seed": int(seed),
+        "config": _jsonable(asdict(cfg)),
+    }
+    return write_coco(out, images, annotations, info)
+
+
+def write_coco(
+    out: Path, images: list[dict], annotations: list[dict], info: dict[str, Any]
+) -> Path:
+    """Writes out/annotations.json (COCO detection, our categories, images
+    under out/images); returns its path. The one writer of this layout."""
     coco = {
         "info": {
-            "description": "nanonav synthetic AI-deck obstacle frames (ocu.sim.dataset)",
-            "version": _FORMAT_VERSION,
-            "split": split_name,
-            "seed": int(seed),
+            **info,
             "category_mapping": "ObstacleClass = category_id - 1",
             "image_root": "images",
-            "config": _jsonable(asdict(cfg)),
         },
         "licenses": [],
         "images": images,

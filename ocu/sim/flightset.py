@@ -9,7 +9,6 @@ boxes, in the same COCO layout as `ocu.sim.dataset`.
 
 from __future__ import annotations
 
-import json
 from collections.abc import Sequence
 from pathlib import Path
 
@@ -17,7 +16,7 @@ import cv2
 
 from ocu.protocol import ObstacleClass
 from ocu.sim.camera import Render
-from ocu.sim.dataset import CATEGORIES, DatasetConfig, _annotate
+from ocu.sim.dataset import DatasetConfig, _annotate, write_coco
 from ocu.sim.lockstep import RunConfig, run_lockstep
 from ocu.sim.world import paper_scenario
 
@@ -79,18 +78,8 @@ def record_flights(
                         "success": out_run.success,
                     }
                 )
-    coco = {
-        "info": {
-            "description": "nanonav frames streamed during simulated flights (ocu.sim.flightset)",
-            "category_mapping": "ObstacleClass = category_id - 1",
-            "image_root": "images",
-            "flights": flights,
-        },
-        "licenses": [],
-        "images": images,
-        "annotations": annotations,
-        "categories": CATEGORIES,
+    info = {
+        "description": "nanonav frames streamed during simulated flights (ocu.sim.flightset)",
+        "flights": flights,
     }
-    path = out / "annotations.json"
-    path.write_text(json.dumps(coco, indent=1) + "\n")
-    return path
+    return write_coco(out, images, annotations, info)
