@@ -19,7 +19,7 @@ import random
 import time
 from collections.abc import AsyncIterator, Callable, Sequence
 from dataclasses import dataclass, field
-from typing import Literal, TypeVar
+from typing import Any, Literal, TypeVar
 
 from .cpx import (
     CPXParser,
@@ -138,6 +138,11 @@ class _FrameQueue:
             self._q.put_nowait(item)  # every later get() also ends
             return None
         return item
+
+    async def items(self) -> AsyncIterator[Any]:
+        """Everything put, in order, until end()."""
+        while (item := await self.get()) is not None:
+            yield item
 
 
 class _Connection:
@@ -306,11 +311,7 @@ class DeckClient:
         """Frames as they arrive (oldest discarded if the consumer lags); ends on close."""
         self.start()
         assert self._queue is not None
-        while True:
-            item = await self._queue.get()
-            if item is None:
-                return
-            assert isinstance(item, Frame)
+        async for item in self._queue.items():
             yield item
 
     async def close(self) -> None:
@@ -470,11 +471,7 @@ class DeckListener:
     async def frames(self) -> AsyncIterator[PeerFrame]:
         await self.start()
         assert self._queue is not None
-        while True:
-            item = await self._queue.get()
-            if item is None:
-                return
-            assert isinstance(item, PeerFrame)
+        async for item in self._queue.items():
             yield item
 
     async def close(self) -> None:
