@@ -49,6 +49,7 @@ import numpy as np
 
 __all__ = [
     "DEFAULT_CLASS_NAMES",
+    "DEFAULT_NMS_IOU",
     "BoxDetection",
     "Detector",
     "DetectorError",
@@ -70,6 +71,7 @@ BBOX_XFORM_CLIP: float = math.log(1000.0 / 16)
 #: Per class, at most this many candidates enter NMS (torchvision SSD's
 #: ``topk_candidates``): bounds the NMS cost when many anchors pass a low
 #: threshold, as with a poorly trained model.
+DEFAULT_NMS_IOU = 0.6  # per-class NMS IoU of torchvision's SSD postprocess
 DEFAULT_PRE_NMS_TOP_K: int = 400
 
 # (img - 127.5) / 127.5 for every uint8 value: one table look-up per frame
@@ -250,7 +252,7 @@ class OnnxDetector:
         input_size: tuple[int, int] | None = None,
         providers: Sequence[str] | None = None,
         score_threshold: float = 0.01,
-        nms_iou: float = 0.6,
+        nms_iou: float = DEFAULT_NMS_IOU,
         max_detections: int = 100,
         intra_op_threads: int = 2,
         pre_nms_top_k: int = DEFAULT_PRE_NMS_TOP_K,

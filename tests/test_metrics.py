@@ -66,6 +66,30 @@ def test_perfect_predictions_score_one() -> None:
     assert g.map == pytest.approx(1.0)
 
 
+def test_generic_class_counts_one_object_named_twice_once() -> None:
+    # Image 1: its obstacle found as "cube" (0.9) and, on the same box, as "short"
+    # (0.85); image 2: its obstacle found at 0.8. Merged without NMS the second
+    # name ranks above image 2's hit as a false positive; as one obstacle it is not.
+    gt = _gt([[(1, [10, 10, 50, 60])], [(2, [100, 50, 80, 40])]])
+    dets = [
+        {"image_id": 1, "category_id": 1, "bbox": [10, 10, 50, 60], "score": 0.9},
+        {"image_id": 1, "category_id": 2, "bbox": [11, 10, 50, 61], "score": 0.85},
+        {"image_id": 2, "category_id": 2, "bbox": [100, 50, 80, 40], "score": 0.8},
+    ]
+    g, merged = merge_classes(gt, dets)
+    assert [d["score"] for d in merged] == [0.9, 0.8]
+    assert coco_map(g, merged).map50 == pytest.approx(1.0)
+    g, every = merge_classes(gt, dets, nms_iou=None)
+    assert len(every) == 3
+    assert coco_map(g, every).map50 < 0.9
+    # Two obstacles side by side (IoU below the NMS threshold) both stay.
+    apart = [
+        {"image_id": 1, "category_id": 1, "bbox": [10, 10, 50, 60], "score": 0.9},
+        {"image_id": 1, "category_id": 2, "bbox": [45, 10, 50, 60], "score": 0.85},
+    ]
+    assert len(merge_classes(gt, apart)[1]) == 2
+
+
 def test_empty_predictions_score_zero_without_crash() -> None:
     s = coco_map(GT, [])
     assert s.map == 0.0 and s.map50 == 0.0

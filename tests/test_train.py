@@ -153,3 +153,39 @@ def test_non_finite_loss_stops_the_run(tiny_coco: Path, tmp_path: Path, capsys) 
     args = train_mod.get_args_parser().parse_args(_args(tiny_coco, tmp_path, 3, lr=1e30))
     assert train_mod.main(args) == 1
     assert "non-finite loss" in capsys.readouterr().err
+
+
+def test_several_folders_train_as_one_set(tiny_coco: Path, tmp_path: Path) -> None:
+    from ocu.train.data import ConcatFolders
+
+    a, b = CocoFolder(tiny_coco), CocoFolder(tiny_coco)
+    both = ConcatFolders([a, b])
+    assert len(both) == 8 and both.class_names == a.class_names
+    img, tgt = both[(5, 123)]
+    ref_img, ref_tgt = b[(1, 123)]
+    assert torch.equal(img, ref_img) and torch.equal(tgt["boxes"], ref_tgt["boxes"])
+    with pytest.raises(IndexError):
+        both[8]
+    argv = _args(tiny_coco, tmp_path, 2) + ["--data", str(tiny_coco)]
+    assert train_mod.main(train_mod.get_args_parser().parse_args(argv)) == 0
+
+
+def test_init_from_fine_tunes_with_a_new_schedule(tiny_coco: Path, tmp_path: Path, capsys) -> None:
+    parser = train_mod.get_args_parser()
+    first = tmp_path / "first"
+    assert train_mod.main(parser.parse_args(_args(tiny_coco, first, 3))) == 0
+    base = load_checkpoint(first / "checkpoint.pth")
+    tuned = tmp_path / "tuned"
+    argv = _args(tiny_coco, tuned, 2, lr=0.0) + ["--init-from", str(first / "checkpoint.pth")]
+    assert train_mod.main(parser.parse_args(argv)) == 0
+    out = load_checkpoint(tuned / "checkpoint.pth")
+    # A new run (step count from 0), starting from the first run's weights: with
+    # lr 0 the convolution weights stay exactly those (BatchNorm statistics move).
+    assert out["step"] == 2
+    convs = [k for k, v in base["model"].items() if v.ndim == 4]
+    assert convs and all(torch.equal(base["model"][k], out["model"][k]) for k in convs)
+    # Another model's checkpoint is refused, with the reason.
+    wrong = _args(tiny_coco, tmp_path / "wrong", 1, width_mult=0.5)
+    wrong += ["--init-from", str(first / "checkpoint.pth")]
+    assert train_mod.main(parser.parse_args(wrong)) == 2
+    assert "holds another model" in capsys.readouterr().err

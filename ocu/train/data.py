@@ -25,6 +25,7 @@ from torchvision import tv_tensors
 
 __all__ = [
     "CocoFolder",
+    "ConcatFolders",
     "StepBatchSampler",
     "annotations_path",
     "collate",
@@ -124,6 +125,35 @@ class CocoFolder(Dataset):
                     torch.manual_seed(seed)
                     image, target = self.transforms(image, target)
         return image, target
+
+
+class ConcatFolders(Dataset):
+    """Several COCO folders as one training set (same classes, same order),
+    indexed like `CocoFolder`, (index, seed) pairs included."""
+
+    def __init__(self, parts: list[CocoFolder]) -> None:
+        if not parts:
+            raise ValueError("no COCO folder given")
+        names = parts[0].class_names
+        for part in parts[1:]:
+            if part.class_names != names:
+                raise ValueError(
+                    f"{part.ann_file} has classes {part.class_names}, "
+                    f"{parts[0].ann_file} has {names}"
+                )
+        self.parts, self.class_names = parts, names
+        self.offsets = np.cumsum([0] + [len(p) for p in parts])
+
+    def __len__(self) -> int:
+        return int(self.offsets[-1])
+
+    def __getitem__(self, index: int | tuple[int, int]) -> tuple[Tensor, dict[str, Any]]:
+        i, seed = index if isinstance(index, tuple) else (index, None)
+        if not 0 <= i < len(self):
+            raise IndexError(f"index {i} out of range for {len(self)} images")
+        k = int(np.searchsorted(self.offsets, i, side="right")) - 1
+        local = int(i - self.offsets[k])
+        return self.parts[k][(local, seed) if seed is not None else local]
 
 
 def collate(batch: list[tuple[Tensor, dict]]) -> tuple[Tensor, list[dict[str, Any]]]:

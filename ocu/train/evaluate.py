@@ -2,9 +2,14 @@
 
 Metrics (spec/detector.md, the paper's Sec. III-C):
 
-- COCO mAP@.5:.95 and mAP@.5 for one generic "obstacle" class (all classes
-  merged, the paper's headline figure) and per class; all detections, up to
-  100 per image, go in (as TF's evaluator does);
+- COCO mAP@.5:.95 and mAP@.5 for one generic "obstacle" class (the paper's
+  headline figure) and per class; all detections, up to 100 per image, go in
+  (as TF's evaluator does). The generic detector is the class-wise one with
+  its class names dropped: the boxes it gives one object under several names
+  (per-class NMS keeps a "short" and a "column" on the same box) are one
+  obstacle, so the merged detections pass a class-agnostic NMS at the
+  detector's IoU before scoring; otherwise each extra name would count as a
+  false positive of a detector that found the obstacle;
 - recall at score 0.5: the share of frames with an obstacle whose top-1
   detection above 0.5 (Algorithm 1, what the planner gets) overlaps a true
   box with IoU >= 0.5, whatever the class; and the share of obstacle-free
@@ -37,6 +42,8 @@ from typing import Any
 import cv2
 import numpy as np
 
+from ocu.detector import DEFAULT_NMS_IOU, nms
+
 __all__ = [
     "CocoScores",
     "cli",
@@ -57,6 +64,8 @@ DEFAULT_JPEG_QUALITY = 80
 #: The paper's window: 10 consecutive frames.
 DEFAULT_WINDOW = 10
 GENERIC_CATEGORY = {"id": 1, "name": "obstacle", "supercategory": "obstacle"}
+#: Class-agnostic NMS IoU of the generic detector: the OnnxDetector's per-class one.
+GENERIC_NMS_IOU = DEFAULT_NMS_IOU
 
 
 def _coco_api() -> tuple[Any, Any]:
@@ -81,13 +90,29 @@ def _coco_from_dict(d: dict[str, Any]) -> Any:
 
 
 def merge_classes(
-    gt: dict[str, Any], dets: Sequence[dict[str, Any]]
+    gt: dict[str, Any],
+    dets: Sequence[dict[str, Any]],
+    nms_iou: float | None = GENERIC_NMS_IOU,
 ) -> tuple[dict[str, Any], list[dict[str, Any]]]:
-    """GT and detections with every category mapped to one generic obstacle."""
+    """GT and detections with every category mapped to one generic obstacle.
+    ``nms_iou``: the detections of each image then pass a class-agnostic NMS
+    at this IoU (None: every detection is kept, duplicates included)."""
     g = dict(gt)
     g["annotations"] = [{**a, "category_id": 1} for a in gt["annotations"]]
     g["categories"] = [GENERIC_CATEGORY]
-    return g, [{**d, "category_id": 1} for d in dets]
+    merged = [{**d, "category_id": 1} for d in dets]
+    if nms_iou is None or not merged:
+        return g, merged
+    per_image: dict[int, list[dict[str, Any]]] = {}
+    for d in merged:
+        per_image.setdefault(d["image_id"], []).append(d)
+    kept: list[dict[str, Any]] = []
+    for ds in per_image.values():
+        boxes = np.array([_xyxy(d["bbox"]) for d in ds], dtype=np.float64)
+        scores = np.array([d["score"] for d in ds], dtype=np.float64)
+        keep = nms(boxes, scores, np.zeros(len(ds), dtype=np.int64), nms_iou, len(ds))
+        kept.extend(ds[int(k)] for k in keep)
+    return g, kept
 
 
 @dataclass

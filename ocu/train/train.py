@@ -22,7 +22,13 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from ocu.train.data import CocoFolder, StepBatchSampler, collate, ensure_synthetic
+from ocu.train.data import (
+    CocoFolder,
+    ConcatFolders,
+    StepBatchSampler,
+    collate,
+    ensure_synthetic,
+)
 from ocu.train.engine import (
     NonFiniteLossError,
     TrainState,
@@ -45,7 +51,13 @@ def get_args_parser(add_help: bool = True) -> argparse.ArgumentParser:
         formatter_class=argparse.ArgumentDefaultsHelpFormatter,
     )
     d = p.add_argument_group("data")
-    d.add_argument("--data", type=str, default=None, help="COCO folder (or its annotations.json)")
+    d.add_argument(
+        "--data",
+        type=str,
+        action="append",
+        default=None,
+        help="COCO folder (or its annotations.json); repeat to train on several",
+    )
     d.add_argument(
         "--synthetic",
         type=int,
@@ -91,12 +103,25 @@ def get_args_parser(add_help: bool = True) -> argparse.ArgumentParser:
     r.add_argument("--output-dir", type=str, default="runs/detector")
     r.add_argument("--checkpoint-every", type=int, default=500)
     r.add_argument("--resume", type=str, default="", help="checkpoint to resume from")
+    r.add_argument(
+        "--init-from",
+        type=str,
+        default="",
+        help="fine-tune: start from this checkpoint's weights (same model), with a new "
+        "schedule, optimiser and step count (unlike --resume, which continues a run)",
+    )
     r.add_argument("--device", type=str, default="cuda" if torch.cuda.is_available() else "cpu")
     r.add_argument("--threads", type=int, default=0, help="torch CPU threads, 0 = default")
     r.add_argument("--seed", type=int, default=0)
     r.add_argument("--log-every", type=int, default=10)
     r.add_argument("--no-progress", action="store_true", help="log lines instead of a bar")
     return p
+
+
+def training_set(paths: list[Path], transforms: DetectionPresetTrain) -> CocoFolder | ConcatFolders:
+    """One COCO folder, or several concatenated; they must name the same classes."""
+    parts = [CocoFolder(p, transforms) for p in paths]
+    return parts[0] if len(parts) == 1 else ConcatFolders(parts)
 
 
 def _seed_everything(seed: int) -> None:
@@ -121,17 +146,22 @@ def main(args: argparse.Namespace) -> int:
     out = Path(args.output_dir)
     out.mkdir(parents=True, exist_ok=True)
 
+    if isinstance(args.data, str):  # a checkpoint written before --data could repeat
+        args.data = [args.data]
     if args.data:
-        data_path: Path = Path(args.data)
+        data_paths = [Path(d) for d in args.data]
     elif args.synthetic:
-        data_path = ensure_synthetic(args.cache_dir, args.synthetic, args.data_seed, "train")
+        data_paths = [ensure_synthetic(args.cache_dir, args.synthetic, args.data_seed, "train")]
     else:
         print("error: give --data COCO_FOLDER or --synthetic N", file=sys.stderr)
         return 2
     input_size = (int(args.input_size[0]), int(args.input_size[1]))
-    dataset = CocoFolder(
-        data_path, DetectionPresetTrain(input_size, args.hflip_prob, not args.no_iou_crop)
-    )
+    preset = DetectionPresetTrain(input_size, args.hflip_prob, not args.no_iou_crop)
+    try:
+        dataset = training_set(data_paths, preset)
+    except ValueError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
     config = ModelConfig(
         width_mult=args.width_mult,
         input_height=input_size[0],
@@ -156,6 +186,17 @@ def main(args: argparse.Namespace) -> int:
         optimizer, cosine_with_warmup(args.steps, args.warmup_steps, args.warmup_factor)
     )
     state = TrainState()
+    if args.init_from and resume is None:
+        init = load_checkpoint(args.init_from)
+        if init.get("model_config") != config.to_dict():
+            print(
+                f"error: --init-from {args.init_from} holds another model "
+                f"({init.get('model_config')}), not {config.to_dict()}",
+                file=sys.stderr,
+            )
+            return 2
+        model.load_state_dict(init["model"])
+        print(f"fine-tuning from {args.init_from} (its step {init.get('step')})", flush=True)
     if resume is not None:
         model.load_state_dict(resume["model"])
         optimizer.load_state_dict(resume["optimizer"])
@@ -165,7 +206,8 @@ def main(args: argparse.Namespace) -> int:
         print(f"resumed from {args.resume} at step {state.step}", flush=True)
 
     print(
-        f"data {data_path} ({len(dataset)} images), model width {args.width_mult} "
+        f"data {', '.join(map(str, data_paths))} ({len(dataset)} images), "
+        f"model width {args.width_mult} "
         f"input {input_size[0]}x{input_size[1]}, {count_parameters(model) / 1e6:.2f} M params, "
         f"{model.anchors.shape[0]} anchors, device {device}, steps {state.step}->{args.steps}",
         flush=True,
