@@ -166,7 +166,7 @@ def test_several_folders_train_as_one_set(tiny_coco: Path, tmp_path: Path) -> No
     assert torch.equal(img, ref_img) and torch.equal(tgt["boxes"], ref_tgt["boxes"])
     with pytest.raises(IndexError):
         both[8]
-    argv = _args(tiny_coco, tmp_path, 2) + ["--data", str(tiny_coco)]
+    argv = [*_args(tiny_coco, tmp_path, 2), "--data", str(tiny_coco)]
     assert train_mod.main(train_mod.get_args_parser().parse_args(argv)) == 0
 
 
@@ -176,7 +176,7 @@ def test_init_from_fine_tunes_with_a_new_schedule(tiny_coco: Path, tmp_path: Pat
     assert train_mod.main(parser.parse_args(_args(tiny_coco, first, 3))) == 0
     base = load_checkpoint(first / "checkpoint.pth")
     tuned = tmp_path / "tuned"
-    argv = _args(tiny_coco, tuned, 2, lr=0.0) + ["--init-from", str(first / "checkpoint.pth")]
+    argv = [*_args(tiny_coco, tuned, 2, lr=0.0), "--init-from", str(first / "checkpoint.pth")]
     assert train_mod.main(parser.parse_args(argv)) == 0
     out = load_checkpoint(tuned / "checkpoint.pth")
     # A new run (step count from 0), starting from the first run's weights: with
@@ -189,3 +189,19 @@ def test_init_from_fine_tunes_with_a_new_schedule(tiny_coco: Path, tmp_path: Pat
     wrong += ["--init-from", str(first / "checkpoint.pth")]
     assert train_mod.main(parser.parse_args(wrong)) == 2
     assert "holds another model" in capsys.readouterr().err
+
+
+def test_weights_file_exports_and_fine_tunes(tiny_coco: Path, tmp_path: Path) -> None:
+    from ocu.train.export import load_model, save_weights
+
+    parser = train_mod.get_args_parser()
+    assert train_mod.main(parser.parse_args(_args(tiny_coco, tmp_path / "run", 3))) == 0
+    full = load_checkpoint(tmp_path / "run" / "checkpoint.pth")
+    w = save_weights(full, tmp_path / "detector.pth")
+    assert set(load_checkpoint(w)) == {"model_config", "model", "step"}
+    assert w.stat().st_size < (tmp_path / "run" / "checkpoint.pth").stat().st_size
+    model, _ = load_model(w)
+    for k, v in model.state_dict().items():
+        assert torch.equal(v, full["model"][k]), k
+    argv = [*_args(tiny_coco, tmp_path / "tuned", 1), "--init-from", str(w)]
+    assert train_mod.main(parser.parse_args(argv)) == 0

@@ -25,7 +25,7 @@ from torch import Tensor, nn
 from ocu.train.engine import load_checkpoint
 from ocu.train.model import ModelConfig, NanoSSD, build_model
 
-__all__ = ["cli", "export_onnx", "get_args_parser", "load_model", "main"]
+__all__ = ["cli", "export_onnx", "get_args_parser", "load_model", "main", "save_weights"]
 
 OPSET = 17
 
@@ -109,7 +109,24 @@ def get_args_parser(add_help: bool = True) -> argparse.ArgumentParser:
     )
     p.add_argument("checkpoint", help="training checkpoint (.pth)")
     p.add_argument("--output", "-o", default="ocu/models/detector.onnx")
+    p.add_argument(
+        "--weights",
+        default="",
+        help="also write the weights alone (no optimiser state): a small file that "
+        "`nanonav train --init-from` fine-tunes and this command exports",
+    )
     return p
+
+
+def save_weights(ckpt: dict[str, Any], path: str | Path) -> Path:
+    """A training checkpoint's model alone: config, weights, step (half its size)."""
+    import torch
+
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    keep = {k: ckpt[k] for k in ("model_config", "model", "step") if k in ckpt}
+    torch.save(keep, path)
+    return path
 
 
 def main(args: argparse.Namespace) -> int:
@@ -119,6 +136,9 @@ def main(args: argparse.Namespace) -> int:
     from ocu.detector import OnnxDetector
 
     det = OnnxDetector(out)
+    if args.weights:
+        w = save_weights(ckpt, args.weights)
+        print(f"{w}: weights, {w.stat().st_size / 1024:.0f} KiB")
     size_kb = out.stat().st_size / 1024
     print(
         f"{out}: {det.input_height}x{det.input_width}, {det.num_classes} classes "
