@@ -5,6 +5,7 @@ from __future__ import annotations
 import json
 import math
 
+import cv2
 import numpy as np
 import pytest
 
@@ -231,3 +232,32 @@ def test_record_cli_splits_a_folder(tmp_path, capsys) -> None:
     assert cli(["--split", str(tmp_path), "--seed", "1"]) == 0
     assert "train: 8 images" in capsys.readouterr().out
     assert cli([]) == 2
+
+
+@pytest.mark.integration
+@pytest.mark.timeout(30)
+async def test_record_saves_a_live_stream_given_as_deck_host_port(tmp_path) -> None:
+    from ocu.cpx import encode_frame
+    from ocu.deck import FrameStreamer
+    from ocu.train.record import _record, get_args_parser
+
+    frames = [np.full((244, 324), 40 * k, dtype=np.uint8) for k in range(1, 4)]
+    async with FrameStreamer([encode_frame(f, 324, 244) for f in frames], fps=60) as deck:
+        host, port = deck.address
+        args = get_args_parser().parse_args(
+            [str(tmp_path), "--deck", f"{host}:{port}", "--frames", "3"]
+        )
+        path = await _record(args)
+    coco = json.loads(path.read_text())
+    assert len(coco["images"]) == 3
+    saved = [cv2.imread(str(tmp_path / "images" / i["file_name"]), 0) for i in coco["images"]]
+    # Frames cycle through the three; each saved one is one of them, bit for bit.
+    assert all(any(np.array_equal(s, f) for f in frames) for s in saved)
+
+
+def test_record_refuses_a_bad_deck_address(tmp_path, capsys) -> None:
+    from ocu.train.record import cli
+
+    assert cli([str(tmp_path), "--deck", "nowhere:port"]) == 2
+    assert "HOST:PORT" in capsys.readouterr().err
+    assert not any(tmp_path.iterdir())

@@ -151,7 +151,14 @@ def get_args_parser(add_help: bool = True) -> argparse.ArgumentParser:
         add_help=add_help,
     )
     p.add_argument("out_dir", nargs="?", help="where to record (images/ + annotations.json)")
-    p.add_argument("--host", default=None, help="deck address (DeckClient's default)")
+    p.add_argument(
+        "--deck",
+        metavar="HOST:PORT",
+        default=None,
+        help="the CPX stream to record, as for `nanonav fly` (default 192.168.4.1:5000, the "
+        "deck's access point; 127.0.0.1:5000 for `nanonav sim`)",
+    )
+    p.add_argument("--host", default=None, help="deck address alone (--deck says both)")
     p.add_argument("--port", type=int, default=None)
     p.add_argument("--frames", type=int, default=1000, help="stop after this many saved")
     p.add_argument("--every", type=int, default=1, help="keep every n-th frame")
@@ -173,6 +180,10 @@ async def _record(args: argparse.Namespace) -> Path:
     from ocu.deck import DeckClient
 
     kw: dict[str, Any] = {"bayer": args.bayer}
+    if args.deck:
+        from ocu.server import parse_host_port
+
+        kw["host"], kw["port"] = parse_host_port(args.deck)
     if args.host:
         kw["host"] = args.host
     if args.port:
@@ -192,6 +203,14 @@ def main(args: argparse.Namespace) -> int:
     if not args.out_dir:
         print("error: give OUT_DIR to record into (or --split DATA)", file=sys.stderr)
         return 2
+    if args.deck:
+        from ocu.server import parse_host_port
+
+        try:
+            parse_host_port(args.deck)
+        except ValueError as exc:
+            print(f"error: --deck: {exc}", file=sys.stderr)
+            return 2
     try:
         path = asyncio.run(_record(args))
     except KeyboardInterrupt:
