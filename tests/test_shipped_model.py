@@ -1,0 +1,72 @@
+"""The shipped detector (ocu/models/detector.onnx) loads and sees the paper's obstacles."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import pytest
+
+pytest.importorskip("onnxruntime")
+
+from ocu.cli import DEFAULT_MODEL
+from ocu.detector import OnnxDetector, best_detection
+from ocu.protocol import ObstacleClass
+from ocu.sim.camera import Camera, CameraConfig, CameraPose
+from ocu.sim.world import paper_scenario
+
+pytestmark = pytest.mark.unit
+
+
+@pytest.fixture(scope="module")
+def detector() -> OnnxDetector:
+    return OnnxDetector(DEFAULT_MODEL)
+
+
+def _iou(a: tuple[float, ...], b: tuple[float, ...]) -> float:
+    iw = max(0.0, min(a[2], b[2]) - max(a[0], b[0]))
+    ih = max(0.0, min(a[3], b[3]) - max(a[1], b[1]))
+    inter = iw * ih
+    return inter / ((a[2] - a[0]) * (a[3] - a[1]) + (b[2] - b[0]) * (b[3] - b[1]) - inter)
+
+
+def test_shipped_model_is_the_native_frame_four_class_detector(detector) -> None:
+    assert (detector.input_height, detector.input_width) == (244, 324)
+    assert detector.class_names == ("cube", "short", "large", "column")
+    # The model card's record describes this very file.
+    card = json.loads((Path(DEFAULT_MODEL).parent / "detector.json").read_text())
+    meta = detector._session.get_modelmeta().custom_metadata_map
+    assert json.loads(meta["model_config"]) == card["model_config"]
+    assert int(meta["training_step"]) == card["training"]["stages"][-1]["steps"]
+
+
+@pytest.mark.parametrize("cls", [ObstacleClass.SHORT, ObstacleClass.LARGE])
+@pytest.mark.parametrize("x", [0.0, 0.8])
+def test_it_finds_the_paper_obstacle_ahead(detector, cls, x) -> None:
+    # From the take-off point and on the way, facing B: the obstacle 2 m from A.
+    cam = Camera(CameraConfig(), paper_scenario(cls), seed=1)
+    frame = cam.render(CameraPose(x, 0.0, 0.3, 0.0))
+    (truth,) = frame.boxes
+    best = best_detection(detector.detect(frame.image))
+    assert best is not None
+    assert (
+        _iou((best.xm, best.ym, best.xM, best.yM), (truth.xm, truth.ym, truth.xM, truth.yM)) >= 0.6
+    )
+
+
+def test_it_stays_quiet_on_the_paper_room_without_an_obstacle_in_view(detector) -> None:
+    # Views all round from three spots of the paper's room (desks, cabinets, a
+    # sofa, shelves, other cardboard boxes): the frames that show no obstacle.
+    cam = Camera(CameraConfig(), paper_scenario(ObstacleClass.LARGE), seed=1)
+    quiet, alarms = 0, []
+    for x, y in [(0.0, 0.0), (3.0, 0.0), (1.0, 1.0)]:
+        for yaw in range(0, 360, 30):
+            frame = cam.render(CameraPose(x, y, 0.3, float(yaw)))
+            if frame.boxes:
+                continue
+            quiet += 1
+            best = best_detection(detector.detect(frame.image))
+            if best is not None:
+                alarms.append((x, y, yaw, round(best.score, 2)))
+    assert quiet >= 20
+    assert len(alarms) <= 1, alarms
