@@ -13,7 +13,9 @@ import pytest
 from ocu.cpx import FrameFormat
 from ocu.detector import FakeDetector
 from ocu.mission import MissionTimeouts
+from ocu.protocol import ObstacleClass
 from ocu.server import DroneSpec, fly
+from ocu.sim.camera import TruthBox
 from ocu.sim.drone import DroneParams
 from ocu.sim.oracle import OracleDetector
 from ocu.sim.runtime import SimConfig, SimRuntime
@@ -171,23 +173,12 @@ async def test_a_collision_is_recorded_and_ends_the_run():
     assert not outcome.landed
 
 
-@dataclass(frozen=True)
-class StandInTruthBox:
-    obstacle_id: int
-    cls: int
-    xm: float
-    ym: float
-    xM: float
-    yM: float
-    visible_fraction: float = 1.0
-
-
 class SideBoxCamera(FlatCamera):
     """One box at the left edge: seen, but outside the critical field of view."""
 
     def render(self, pose: Any, yaw_rate_dps: float) -> Rendered:
         frame = super().render(pose, yaw_rate_dps)
-        frame.boxes = [StandInTruthBox(0, 1, 5.0, 60.0, 60.0, 180.0)]
+        frame.boxes = [TruthBox(0, ObstacleClass(1), 5.0, 60.0, 60.0, 180.0, 1.0)]
         return frame
 
 

@@ -5,7 +5,6 @@ from __future__ import annotations
 import asyncio
 import statistics
 import time
-from dataclasses import dataclass
 
 import cv2
 import numpy as np
@@ -13,32 +12,21 @@ import pytest
 
 from ocu.cpx import FrameFormat, ImageHeader
 from ocu.deck import DeckClient
+from ocu.protocol import ObstacleClass
+from ocu.sim.camera import TruthBox
 from ocu.sim.simdeck import FrameTruth, SimDeck, TruthLog, frame_key, split_jpeg
 from ocu.sim.timing import LinkTiming
 
 W, H = 324, 244
 
 
-@dataclass(frozen=True)
-class StandInBox:
-    """A stand-in for the camera's TruthBox."""
-
-    obstacle_id: int
-    cls: int
-    xm: float
-    ym: float
-    xM: float
-    yM: float
-    visible_fraction: float = 1.0
-
-
-def noise_render(t: float) -> tuple[np.ndarray, list[StandInBox]]:
+def noise_render(t: float) -> tuple[np.ndarray, list[TruthBox]]:
     """A different image for every capture time (so every frame has its own key),
     with one box whose position encodes the time."""
     seed = round(t * 1e6) % 2**32
     image = np.random.default_rng(seed).integers(0, 256, (H, W), dtype=np.uint8)
     image = cv2.GaussianBlur(image, (5, 5), 0)  # JPEG-friendly, like a real scene
-    return image, [StandInBox(1, 2, 10.0, 20.0, 100.0 + (seed % 100), 200.0)]
+    return image, [TruthBox(1, ObstacleClass(2), 10.0, 20.0, 100.0 + (seed % 100), 200.0, 1.0)]
 
 
 async def wait_until(cond, timeout: float = 5.0, what: str = "condition") -> None:
