@@ -54,8 +54,8 @@ CORE := planner sm nav_protocol
 CORE_SRC := $(addsuffix .c,$(CORE))
 CORE_HDR := planner.h sm.h nav_protocol.h
 
-# The planner vectors, in the shared folder beside the repository.
-VECTORS ?= ../../shared/vectors/planner_vectors.json
+# The planner contract's worked vectors (the tests' copy of the spec's file).
+VECTORS ?= ../tests/vectors/planner_vectors.json
 PYTHON ?= python3
 GEN := $(BUILD)/gen/planner_vectors.c
 

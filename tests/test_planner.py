@@ -23,6 +23,15 @@ def _close(got: float, want: float) -> bool:
     return math.isclose(got, want, rel_tol=1e-3, abs_tol=1e-3)
 
 
+def test_vectors_copy_is_the_spec_s():
+    """The repository's copy of the worked vectors is the spec's file, byte for byte."""
+    from tests.conftest import SPEC_VECTORS, VECTORS
+
+    if not SPEC_VECTORS.exists():
+        pytest.skip(f"no spec folder at {SPEC_VECTORS.parent.parent} to compare the copy with")
+    assert VECTORS.read_bytes() == SPEC_VECTORS.read_bytes()
+
+
 def test_vectors_cover_every_branch(planner_vectors):
     """The vectors exercise each decided point, so replaying them is meaningful."""
     steps = [c for s in planner_vectors["scenarios"] for c in s["calls"] if c["op"] == "step"]
