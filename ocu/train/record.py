@@ -176,6 +176,10 @@ def get_args_parser(add_help: bool = True) -> argparse.ArgumentParser:
     return p
 
 
+class BadDeckAddress(ValueError):
+    """--deck is not HOST:PORT."""
+
+
 async def _record(args: argparse.Namespace) -> Path:
     from ocu.deck import DeckClient
 
@@ -183,7 +187,10 @@ async def _record(args: argparse.Namespace) -> Path:
     if args.deck:
         from ocu.server import parse_host_port
 
-        kw["host"], kw["port"] = parse_host_port(args.deck)
+        try:
+            kw["host"], kw["port"] = parse_host_port(args.deck)
+        except ValueError as exc:  # before anything is opened or written
+            raise BadDeckAddress(str(exc)) from None
     if args.host:
         kw["host"] = args.host
     if args.port:
@@ -203,16 +210,11 @@ def main(args: argparse.Namespace) -> int:
     if not args.out_dir:
         print("error: give OUT_DIR to record into (or --split DATA)", file=sys.stderr)
         return 2
-    if args.deck:
-        from ocu.server import parse_host_port
-
-        try:
-            parse_host_port(args.deck)
-        except ValueError as exc:
-            print(f"error: --deck: {exc}", file=sys.stderr)
-            return 2
     try:
         path = asyncio.run(_record(args))
+    except BadDeckAddress as exc:
+        print(f"error: --deck: {exc}", file=sys.stderr)
+        return 2
     except KeyboardInterrupt:
         print("interrupted", file=sys.stderr)
         return 130
