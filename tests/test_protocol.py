@@ -664,7 +664,9 @@ def test_quantisation_stays_within_half_a_step(score, a, b):
     d = Detection(1, 0, ObstacleClass.CUBE, score, xm, 0.0, xM, 244.0, 324, 244)
     back = Detection.parse(d.serialize())
     assert abs(back.score - score) <= 0.5 / 65535 + 1e-7
-    assert abs(back.xm - xm) <= 1 / 16 and abs(back.xM - xM) <= 1 / 16
+    # Half a 1/8 px step, plus the float32 rounding of the pixel the C receives.
+    px_bound = 1 / 16 + 324.0 * 2.0**-24
+    assert abs(back.xm - xm) <= px_bound and abs(back.xM - xM) <= px_bound
     assert Detection.parse(back.serialize()) == back  # a parsed message is a fixed point
 
 
