@@ -63,6 +63,7 @@ static float pKVel;
 static float pAlpha;
 static float pBeta;
 static float pVMax;
+static float pMarginPx;
 static float pHeight;
 static uint32_t pPerceptionTimeoutMs;
 static uint32_t pLinkTimeoutMs;
@@ -88,6 +89,7 @@ static void paramsFromConfig(void) {
   pAlpha = sm.planner.cfg.alpha;
   pBeta = sm.planner.cfg.beta;
   pVMax = sm.planner.cfg.v_max;
+  pMarginPx = sm.planner.cfg.margin_px;
   pHeight = sm.cfg.takeoff_height;
   pPerceptionTimeoutMs = sm.cfg.perception_timeout_ms;
   pLinkTimeoutMs = sm.cfg.link_timeout_ms;
@@ -103,6 +105,7 @@ static void applyParams(void) {
   pcfg.alpha = pAlpha;
   pcfg.beta = pBeta;
   pcfg.v_max = pVMax;
+  pcfg.margin_px = pMarginPx;
   sm_config_t scfg = sm.cfg;
   scfg.takeoff_height = pHeight;
   scfg.perception_timeout_ms = pPerceptionTimeoutMs;
@@ -260,6 +263,9 @@ PARAM_ADD_WITH_CALLBACK(PARAM_FLOAT, alpha, &pAlpha, onParamChanged)
 PARAM_ADD_WITH_CALLBACK(PARAM_FLOAT, beta, &pBeta, onParamChanged)
 /* Forward speed cap, m/s (0 .. 2). */
 PARAM_ADD_WITH_CALLBACK(PARAM_FLOAT, v_max, &pVMax, onParamChanged)
+/* Horizontal inflation of the box on each side, px (the paper's 20; wider
+ * keeps a jittery detector's box critical longer, docs/experiments.md). */
+PARAM_ADD_WITH_CALLBACK(PARAM_FLOAT, margin_px, &pMarginPx, onParamChanged)
 /* Flight height of the next takeoff without an explicit height, m. */
 PARAM_ADD_WITH_CALLBACK(PARAM_FLOAT, height, &pHeight, onParamChanged)
 /* Ready without a DETECTION this long: hold position, ms. */
