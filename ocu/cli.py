@@ -11,6 +11,17 @@ from ocu import __version__
 
 #: Where the shipped detector lives (issue: the learned model is the default).
 DEFAULT_MODEL = Path(__file__).resolve().parent / "models" / "detector.onnx"
+#: The planner's box inflation in `nanonav demo`, px. The paper's 20 px leaves
+#: the head-on flight at the mercy of a pixel of box jitter around the image
+#: centre (the drone cannot settle on a side and clips the corner); with 60 px
+#: the learned detector passes every seed tried (docs/experiments.md).
+DEMO_MARGIN_PX = 60.0
+#: The demo's flight: A -> (3, 0) -> (6, 0) past a short box and a column set
+#: 0.15 m off the line. The paper's head-on flight (`--scenario paper`) is a coin
+#: toss for its planner with any detector that jitters (docs/experiments.md).
+DEMO_SCENARIO = "slalom"
+#: The paper's (and the firmware's default) box inflation, px.
+PAPER_MARGIN_PX = 20.0
 
 
 def _setup_logging(verbose: bool, quiet: bool = False) -> None:
@@ -24,6 +35,18 @@ def _format(name: str):
     from ocu.cpx import FrameFormat
 
     return FrameFormat.JPEG if name == "jpeg" else FrameFormat.RAW
+
+
+def _margin(text: str) -> float:
+    """argparse type of --margin-px: a finite number of pixels, 0 .. 10000
+    (planner_config_check's bounds)."""
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"not a number: {text!r}") from None
+    if not 0.0 <= value <= 10000.0:
+        raise argparse.ArgumentTypeError(f"must be in 0 .. 10000 px, got {text}")
+    return value
 
 
 def _detector(choice: str):
@@ -51,7 +74,7 @@ def _cmd_demo(args: argparse.Namespace) -> int:
         return 2
     print(
         f"nanonav demo: simulator + OCU over real sockets, scenario {scenario.name}, "
-        f"{args.format.upper()} frames, k_vel {args.k_vel}, "
+        f"{args.format.upper()} frames, k_vel {args.k_vel}, margin {args.margin_px:g} px, "
         f"detector {'oracle' if detector is None else detector.name}"
     )
     try:
@@ -60,6 +83,7 @@ def _cmd_demo(args: argparse.Namespace) -> int:
                 scenario,
                 detector,
                 k_vel=args.k_vel,
+                margin_px=args.margin_px,
                 fmt=_format(args.format),
                 seed=args.seed,
                 runs_root=args.runs,
@@ -91,7 +115,7 @@ def _cmd_sim(args: argparse.Namespace) -> int:
             radio_host=args.host,
             radio_port=args.radio_port,
             seed=args.seed,
-            planner={"k_vel": args.k_vel},
+            planner={"k_vel": args.k_vel, "margin_px": args.margin_px},
             uplink=Impairment(loss=args.loss, latency_s=args.latency_ms / 1000, seed=args.seed),
             downlink=Impairment(
                 loss=args.loss, latency_s=args.latency_ms / 1000, seed=args.seed + 1
@@ -108,7 +132,7 @@ def _cmd_sim(args: argparse.Namespace) -> int:
         print(f"simulated drone in scenario {scenario.name}")
         print(f"  AI-deck (CPX over TCP): {host}:{port}")
         print(f"  radio (cflib):          {runtime.radio_uri}")
-        print(f"fly it: nanonav fly --deck {host}:{port} --radio {runtime.radio_uri} --model PATH")
+        print(f"fly it: nanonav fly --deck {host}:{port} --radio {runtime.radio_uri}")
         try:
             while True:
                 await asyncio.sleep(1.0)
@@ -145,7 +169,12 @@ def _cmd_experiment(args: argparse.Namespace) -> int:
         print(f"nanonav experiment: {exc}")
         return 2
     errors = OracleErrors(box_noise_px=args.oracle_noise, miss_rate=args.oracle_miss)
-    base = RunConfig(scenario=paper_scenario(), fmt=_format(args.format), oracle=errors)
+    base = RunConfig(
+        scenario=paper_scenario(),
+        fmt=_format(args.format),
+        oracle=errors,
+        planner=(("margin_px", args.margin_px),),
+    )
     total = args.runs * len(ex.K_VALUES) * len(ex.CLASSES)
     name = "oracle" if detector is None else detector.name
     with tqdm(total=total, desc=f"paper experiment ({name})", unit="flight") as bar:
@@ -161,7 +190,8 @@ def _cmd_experiment(args: argparse.Namespace) -> int:
     table = ex.format_table(
         cells,
         f"Paper experiment, {args.runs} runs per cell, {args.format.upper()} timing, "
-        f"{name} detector (ours, with the paper's figures in brackets)",
+        f"{name} detector, margin {args.margin_px:g} px "
+        "(ours, with the paper's figures in brackets)",
     )
     print(table)
     args.out.mkdir(parents=True, exist_ok=True)
@@ -218,9 +248,6 @@ def _cmd_fly(args: argparse.Namespace) -> int:
     except ValueError as exc:
         print(f"nanonav fly: {exc}")
         return 2
-    if args.model is None:
-        print("nanonav fly: no detector model: give --model PATH (an ONNX file)")
-        return 2
     try:
         detector = OnnxDetector(args.model)
     except DetectorError as exc:
@@ -260,7 +287,7 @@ def build_parser() -> argparse.ArgumentParser:
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
     demo = sub.add_parser(
         "demo",
-        help="fly the simulated drone from A to B around an obstacle, with the OCU",
+        help="fly the simulated drone from waypoint to waypoint around obstacles, with the OCU",
         description=textwrap.fill(
             "Runs the simulator (rendered camera, simulated Crazyflie running the onboard C, "
             "simulated AI-deck and radio) and the OCU together in real time over the real "
@@ -271,13 +298,23 @@ def build_parser() -> argparse.ArgumentParser:
         ),
     )
     demo.add_argument(
-        "--scenario", default="paper", help="a scenario name or JSON file (default: paper)"
+        "--scenario",
+        default=DEMO_SCENARIO,
+        help=f"a scenario name or JSON file ({DEMO_SCENARIO}: two waypoints past two obstacles; "
+        "'paper': the paper's A to B with one obstacle head-on)",
     )
     demo.add_argument(
         "--detector",
-        default="oracle",
-        help="'oracle' (the renderer's truth; the default until the shipped model meets its "
-        "accuracy targets), 'model' (the shipped ONNX model), or an ONNX file",
+        default="model",
+        help="'model' (the shipped ONNX model, default), 'oracle' (the renderer's truth: "
+        "perfect perception, the ablation), or an ONNX file",
+    )
+    demo.add_argument(
+        "--margin-px",
+        type=_margin,
+        default=DEMO_MARGIN_PX,
+        help=f"the planner's box inflation on each side, px ({DEMO_MARGIN_PX:g}; the paper's "
+        f"{PAPER_MARGIN_PX:g} lets box jitter flip a head-on swerve: docs/experiments.md)",
     )
     demo.add_argument("--format", choices=["raw", "jpeg"], default="raw", help="deck stream")
     demo.add_argument("--k-vel", type=float, default=1.5, help="repulsion strength (1.5)")
@@ -302,6 +339,12 @@ def build_parser() -> argparse.ArgumentParser:
     sim.add_argument("--deck-port", type=int, default=5000, help="AI-deck TCP port (5000)")
     sim.add_argument("--radio-port", type=int, default=19850, help="radio UDP port (19850)")
     sim.add_argument("--k-vel", type=float, default=1.5, help="onboard planner k_vel (1.5)")
+    sim.add_argument(
+        "--margin-px",
+        type=_margin,
+        default=PAPER_MARGIN_PX,
+        help=f"onboard planner box inflation, px ({PAPER_MARGIN_PX:g}, the paper's)",
+    )
     sim.add_argument("--loss", type=float, default=0.0, help="radio packet loss, 0..1 (0)")
     sim.add_argument("--latency-ms", type=float, default=0.0, help="radio latency, ms (0)")
     sim.add_argument("--seed", type=int, default=0)
@@ -323,8 +366,15 @@ def build_parser() -> argparse.ArgumentParser:
     exp.add_argument("--format", choices=["raw", "jpeg"], default="raw", help="link timing")
     exp.add_argument(
         "--detector",
-        default="oracle",
-        help="'oracle' (default), 'model' (the shipped ONNX model), or an ONNX model file",
+        default="model",
+        help="'model' (the shipped ONNX model, default), 'oracle' (the renderer's truth: "
+        "perfect perception, the ablation), or an ONNX model file",
+    )
+    exp.add_argument(
+        "--margin-px",
+        type=_margin,
+        default=PAPER_MARGIN_PX,
+        help=f"the planner's box inflation on each side, px ({PAPER_MARGIN_PX:g}, the paper's)",
     )
     exp.add_argument("--oracle-noise", type=float, default=0.0, help="oracle box jitter, px")
     exp.add_argument("--oracle-miss", type=float, default=0.0, help="oracle miss rate, 0..1")
@@ -372,9 +422,9 @@ def build_parser() -> argparse.ArgumentParser:
         ),
         epilog=(
             "examples:\n"
-            "  nanonav fly --model detector.onnx --waypoints '4,0'\n"
+            "  nanonav fly --waypoints '4,0'\n"
             "  nanonav fly --deck 127.0.0.1:5000 --radio udp://127.0.0.1:19850 "
-            "--model detector.onnx --waypoints '2,0; 4,0'"
+            "--model mine.onnx --waypoints '2,0; 4,0'"
         ),
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )
@@ -391,7 +441,12 @@ def build_parser() -> argparse.ArgumentParser:
         help="the drone's cflib URI (default radio://0/80/2M/E7E7E7E7E7; udp://HOST:PORT "
         "for a simulator)",
     )
-    fly.add_argument("--model", type=Path, help="the detector, an ONNX model file")
+    fly.add_argument(
+        "--model",
+        type=Path,
+        default=DEFAULT_MODEL,
+        help="the detector, an ONNX model file (default: the shipped ocu/models/detector.onnx)",
+    )
     fly.add_argument(
         "--waypoints",
         default="4,0",

@@ -47,6 +47,16 @@ def test_bad_input_is_a_clear_error(argv, message, capsys):
     assert message in capsys.readouterr().out
 
 
+@pytest.mark.parametrize("value", ["-1", "1e9", "nan", "wide"])
+@pytest.mark.parametrize("command", ["demo", "sim", "experiment"])
+def test_a_bad_margin_is_refused_before_anything_runs(command, value, capsys):
+    argv = [command, "--margin-px", value] + (["paper"] if command == "experiment" else [])
+    with pytest.raises(SystemExit) as exc:
+        main(argv)
+    assert exc.value.code == 2
+    assert "--margin-px" in capsys.readouterr().err
+
+
 @pytest.mark.integration
 @pytest.mark.timeout(60)
 def test_sim_serves_a_deck_stream_until_interrupted():

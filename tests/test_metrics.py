@@ -65,6 +65,19 @@ def test_perfect_predictions_score_one() -> None:
     assert s.per_class == {"cube": pytest.approx(1.0), "short": pytest.approx(1.0)}
     g = coco_map(*merge_classes(GT, _perfect(GT)))
     assert g.map == pytest.approx(1.0)
+    # 30 x 30 is small, 50 x 60 and 80 x 40 medium; nothing is large.
+    assert g.by_size["small"] == pytest.approx(1.0)
+    assert g.by_size["medium"] == pytest.approx(1.0)
+    assert math.isnan(g.by_size["large"])
+
+
+def test_ap_by_size_scores_each_size_on_its_own() -> None:
+    # The small box missed, the medium ones found: small 0, medium 1.
+    dets = [d for d in _perfect(GT) if d["bbox"][2] * d["bbox"][3] >= 32**2]
+    g = coco_map(*merge_classes(GT, dets))
+    assert g.by_size["small"] == pytest.approx(0.0)
+    assert g.by_size["medium"] == pytest.approx(1.0)
+    assert g.map < 1.0
 
 
 def test_generic_class_counts_one_object_named_twice_once() -> None:
@@ -95,6 +108,8 @@ def test_empty_predictions_score_zero_without_crash() -> None:
     s = coco_map(GT, [])
     assert s.map == 0.0 and s.map50 == 0.0
     assert s.per_class["cube"] == 0.0
+    assert s.by_size["small"] == 0.0 and s.by_size["medium"] == 0.0
+    assert math.isnan(s.by_size["large"])  # nothing of that size to find
     r = recall_at_threshold(GT, [])
     assert r["recall"] == 0.0 and r["false_alarm"] == 0.0
 

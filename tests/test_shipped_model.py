@@ -9,11 +9,13 @@ import pytest
 
 pytest.importorskip("onnxruntime")
 
-from ocu.cli import DEFAULT_MODEL
+from ocu.cli import DEFAULT_MODEL, DEMO_MARGIN_PX, DEMO_SCENARIO
+from ocu.cpx import FrameFormat
 from ocu.detector import OnnxDetector, best_detection
 from ocu.protocol import ObstacleClass
 from ocu.sim.camera import Camera, CameraConfig, CameraPose
-from ocu.sim.world import paper_scenario
+from ocu.sim.lockstep import RunConfig, run_lockstep
+from ocu.sim.world import load_scenario, paper_scenario
 
 pytestmark = pytest.mark.unit
 
@@ -70,3 +72,22 @@ def test_it_stays_quiet_on_the_paper_room_without_an_obstacle_in_view(detector) 
                 alarms.append((x, y, yaw, round(best.score, 2)))
     assert quiet >= 20
     assert len(alarms) <= 1, alarms
+
+
+@pytest.mark.parametrize("fmt", [FrameFormat.RAW, FrameFormat.JPEG])
+def test_it_flies_the_demo_with_the_demo_s_settings(detector, fmt) -> None:
+    # `nanonav demo`'s defaults: this model, the demo's scenario and margin, in
+    # lockstep (the real-time demo flies the same C on the same frames).
+    scenario = load_scenario(DEMO_SCENARIO)
+    for seed in range(3):
+        cfg = RunConfig(
+            scenario=scenario,
+            k_vel=1.5,
+            fmt=fmt,
+            seed=seed,
+            planner=(("margin_px", DEMO_MARGIN_PX),),
+        )
+        out = run_lockstep(cfg, detector)
+        assert out.success, (fmt.name, seed, out.collision_with, out.min_clearance_m)
+        assert out.min_clearance_m > 0.03
+        assert out.detections_sent == out.frames

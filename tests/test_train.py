@@ -89,10 +89,10 @@ def test_loss_is_finite_and_zero_box_loss_on_negatives() -> None:
         {"boxes": torch.zeros(0, 4), "labels": torch.zeros(0, dtype=torch.int64)},
     ]
     losses = loss_fn(cls_logits, deltas, model.anchors, targets)
-    assert all(math.isfinite(float(v)) for v in losses.values())
+    assert all(math.isfinite(v.detach().item()) for v in losses.values())
     neg = loss_fn(cls_logits[1:], deltas[1:], model.anchors, targets[1:])
-    assert float(neg["bbox_regression"]) == 0.0
-    assert float(neg["classification"]) > 0.0  # every anchor is a negative
+    assert neg["bbox_regression"].detach().item() == 0.0
+    assert neg["classification"].detach().item() > 0.0  # every anchor is a negative
 
 
 def test_train_preset_keeps_boxes_on_the_pixels(tiny_coco: Path) -> None:

@@ -57,20 +57,25 @@ async def run_demo(
     detector: Detector | None = None,
     *,
     k_vel: float = 1.5,
+    margin_px: float | None = None,
     fmt: FrameFormat = FrameFormat.RAW,
     seed: int = 0,
     runs_root: Path = Path("runs"),
     name: str = "demo",
     timeouts: MissionTimeouts | None = None,
 ) -> DemoResult:
-    """Flies the scenario with the simulator and the OCU in this process."""
+    """Flies the scenario with the simulator and the OCU in this process.
+    ``margin_px``: the planner's box inflation (None: the paper's 20 px)."""
+    planner = {"k_vel": k_vel}
+    if margin_px is not None:
+        planner["margin_px"] = margin_px
     config = SimConfig(
         scenario=scenario,
         fmt=fmt,
         deck_port=0,  # free ports: a demo never collides with a running `nanonav sim`
         radio_port=0,
         seed=seed,
-        planner={"k_vel": k_vel},
+        planner=planner,
     )
     runtime = SimRuntime(config)
     await runtime.start()
@@ -154,7 +159,7 @@ def summary_text(
         + ("completed" if result and result.completed else f"ABORTED: {result and result.aborted}"),
         f"reached the final waypoint: {'yes' if o.reached_final else 'NO'}; landed: "
         f"{'yes' if o.landed else 'NO'}; collision: "
-        f"{f'YES (obstacle {o.collision.obstacle_id})' if o.collision else 'no'}"
+        f"{f'YES ({o.collision.what})' if o.collision else 'no'}"
         f"{'; CRASHED: ' + str(o.crash_reason) if o.crashed else ''}",
         f"completion {o.completion_s or 0:.2f} s, true path {o.path_length_m:.2f} m, "
         f"final distance to B {o.final_distance_m:.3f} m, closest approach "

@@ -132,6 +132,13 @@ class Collision:
     x: float  # m, true position of the drone then
     y: float
 
+    @property
+    def what(self) -> str:
+        """What was hit, in words."""
+        if self.obstacle_id is None:
+            return "the room's furniture (not an obstacle)"
+        return f"obstacle {self.obstacle_id}"
+
 
 @dataclass(frozen=True)
 class SimOutcome:
@@ -354,7 +361,7 @@ class SimRuntime:
         if hit is not None and self.collision is None:
             s = self.drone.state
             self.collision = Collision(t, getattr(hit, "obstacle_id", None), s.x, s.y)
-            log.warning("collision at %.2f s with obstacle %s", t, self.collision.obstacle_id)
+            log.warning("collision at %.2f s with %s", t, self.collision.what)
 
     def _clearance(self, t: float) -> None:
         if self.drone.airborne:

@@ -153,7 +153,7 @@ def train_steps(
             losses = loss_fn(cls_logits, bbox_regression, anchors, _to(targets, device))
             loss = sum(losses.values())
             if not torch.isfinite(loss):
-                parts = ", ".join(f"{k} {float(v):.4g}" for k, v in losses.items())
+                parts = ", ".join(f"{k} {float(v.detach()):.4g}" for k, v in losses.items())
                 raise NonFiniteLossError(
                     f"non-finite loss at step {state.step} ({parts}); stopping. "
                     "Try a lower --lr, a longer --warmup-steps or --clip-grad."

@@ -124,6 +124,16 @@ class CocoScores:
     map75: float
     per_class: dict[str, float] = field(default_factory=dict)  # name -> mAP@.5:.95
     per_class_50: dict[str, float] = field(default_factory=dict)
+    # COCO's object sizes -> mAP@.5:.95 (all classes): where the points go.
+    by_size: dict[str, float] = field(default_factory=dict)
+
+
+#: COCO's area ranges, px^2: small < 32^2 <= medium < 96^2 <= large.
+SIZES: tuple[tuple[str, float, float], ...] = (
+    ("small", 0.0, 32.0**2),
+    ("medium", 32.0**2, 96.0**2),
+    ("large", 96.0**2, math.inf),
+)
 
 
 def coco_map(
@@ -136,17 +146,28 @@ def coco_map(
     idset = set(ids)
     cats = sorted(gt["categories"], key=lambda c: c["id"])
     has_gt = any(a["image_id"] in idset and not a.get("iscrowd", 0) for a in gt["annotations"])
+    nan = math.nan
     if not has_gt:
-        nan = math.nan
         return CocoScores(
-            nan, nan, nan, {c["name"]: nan for c in cats}, {c["name"]: nan for c in cats}
+            nan,
+            nan,
+            nan,
+            {c["name"]: nan for c in cats},
+            {c["name"]: nan for c in cats},
+            {name: nan for name, _, _ in SIZES},
         )
     dets = [d for d in dets if d["image_id"] in idset]
     if not dets:
         # COCO.loadRes raises on an empty list; with ground truth to find and
-        # nothing found, every AP is 0.
+        # nothing found, every AP is 0 (NaN for a size with nothing to find).
         zero = {c["name"]: 0.0 for c in cats}
-        return CocoScores(0.0, 0.0, 0.0, dict(zero), dict(zero))
+        areas = [
+            a.get("area", a["bbox"][2] * a["bbox"][3])
+            for a in gt["annotations"]
+            if a["image_id"] in idset and not a.get("iscrowd", 0)
+        ]
+        sizes = {name: 0.0 if any(lo <= v < hi for v in areas) else nan for name, lo, hi in SIZES}
+        return CocoScores(0.0, 0.0, 0.0, dict(zero), dict(zero), sizes)
     coco_gt = _coco_from_dict(gt)
     with contextlib.redirect_stdout(io.StringIO()):
         coco_dt = coco_gt.loadRes(copy.deepcopy(list(dets)))
@@ -167,7 +188,8 @@ def coco_map(
     def fix(v: float) -> float:
         return math.nan if v < 0 else float(v)
 
-    return CocoScores(fix(s[0]), fix(s[1]), fix(s[2]), per_class, per_class_50)
+    by_size = {name: fix(s[3 + i]) for i, (name, _, _) in enumerate(SIZES)}
+    return CocoScores(fix(s[0]), fix(s[1]), fix(s[2]), per_class, per_class_50, by_size)
 
 
 def _iou(a: Sequence[float], b: Sequence[float]) -> float:
@@ -314,7 +336,12 @@ def _scores(gt: dict[str, Any], dets: list[dict[str, Any]], window: int) -> dict
     generic = coco_map(*merge_classes(gt, dets))
     wmap, per_window = window_map(gt, dets, window)
     return {
-        "generic": {"map": generic.map, "map50": generic.map50, "map75": generic.map75},
+        "generic": {
+            "map": generic.map,
+            "map50": generic.map50,
+            "map75": generic.map75,
+            "by_size": generic.by_size,
+        },
         "per_class_map": per_class.per_class,
         "per_class_map50": per_class.per_class_50,
         "mean_class_map": per_class.map,
@@ -381,6 +408,8 @@ def format_report(r: dict[str, Any]) -> str:
         )
         per = "  ".join(f"{k} {_pct(v)}" for k, v in s["per_class_map"].items())
         lines.append(f"       per class mAP@.5:.95: {per}  (mean {_pct(s['mean_class_map'])})")
+        sizes = "  ".join(f"{k} {_pct(v)}" for k, v in g.get("by_size", {}).items())
+        lines.append(f"       generic mAP@.5:.95 by size (COCO's px^2 ranges): {sizes}")
     return "\n".join(lines)
 
 
