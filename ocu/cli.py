@@ -14,14 +14,13 @@ DEFAULT_MODEL = Path(__file__).resolve().parent / "models" / "detector.onnx"
 #: The planner's box inflation in `nanonav demo`, px. The paper's 20 px leaves
 #: the head-on flight at the mercy of a pixel of box jitter around the image
 #: centre (the drone cannot settle on a side and clips the corner); with 60 px
-#: the learned detector passes every seed tried (docs/experiments.md).
+#: the learned detector flies the demo's slalom in every seed tried (40 of 40
+#: in lockstep, RAW and JPEG; docs/experiments.md).
 DEMO_MARGIN_PX = 60.0
 #: The demo's flight: A -> (3, 0) -> (6, 0) past a short box and a column set
 #: 0.15 m off the line. The paper's head-on flight (`--scenario paper`) is a coin
 #: toss for its planner with any detector that jitters (docs/experiments.md).
 DEMO_SCENARIO = "slalom"
-#: The paper's (and the firmware's default) box inflation, px.
-PAPER_MARGIN_PX = 20.0
 
 
 def _setup_logging(verbose: bool, quiet: bool = False) -> None:
@@ -276,6 +275,10 @@ def _cmd_fly(args: argparse.Namespace) -> int:
 
 
 def build_parser() -> argparse.ArgumentParser:
+    from ocu.firmware import PlannerConfig
+
+    # The paper's box inflation: the C's own default, not a copy of it.
+    paper_margin_px = PlannerConfig.default().margin_px
     parser = argparse.ArgumentParser(
         prog="nanonav",
         description=(
@@ -314,7 +317,7 @@ def build_parser() -> argparse.ArgumentParser:
         type=_margin,
         default=DEMO_MARGIN_PX,
         help=f"the planner's box inflation on each side, px ({DEMO_MARGIN_PX:g}; the paper's "
-        f"{PAPER_MARGIN_PX:g} lets box jitter flip a head-on swerve: docs/experiments.md)",
+        f"{paper_margin_px:g} lets box jitter flip a head-on swerve: docs/experiments.md)",
     )
     demo.add_argument("--format", choices=["raw", "jpeg"], default="raw", help="deck stream")
     demo.add_argument("--k-vel", type=float, default=1.5, help="repulsion strength (1.5)")
@@ -342,8 +345,8 @@ def build_parser() -> argparse.ArgumentParser:
     sim.add_argument(
         "--margin-px",
         type=_margin,
-        default=PAPER_MARGIN_PX,
-        help=f"onboard planner box inflation, px ({PAPER_MARGIN_PX:g}, the paper's)",
+        default=paper_margin_px,
+        help=f"onboard planner box inflation, px ({paper_margin_px:g}, the paper's)",
     )
     sim.add_argument("--loss", type=float, default=0.0, help="radio packet loss, 0..1 (0)")
     sim.add_argument("--latency-ms", type=float, default=0.0, help="radio latency, ms (0)")
@@ -373,8 +376,8 @@ def build_parser() -> argparse.ArgumentParser:
     exp.add_argument(
         "--margin-px",
         type=_margin,
-        default=PAPER_MARGIN_PX,
-        help=f"the planner's box inflation on each side, px ({PAPER_MARGIN_PX:g}, the paper's)",
+        default=paper_margin_px,
+        help=f"the planner's box inflation on each side, px ({paper_margin_px:g}, the paper's)",
     )
     exp.add_argument("--oracle-noise", type=float, default=0.0, help="oracle box jitter, px")
     exp.add_argument("--oracle-miss", type=float, default=0.0, help="oracle miss rate, 0..1")
