@@ -72,6 +72,12 @@ def plot_topview(
     ax.grid(alpha=0.3)
     # Beside the axes: inside, "best" still covers a waypoint or a path end.
     ax.legend(fontsize=8, loc="upper left", bbox_to_anchor=(1.01, 1.0), borderaxespad=0.0)
+    # Equal axes in a fixed figure leave bands of white above and below a long,
+    # narrow flight: fit the figure's height to the data's aspect instead.
+    x0, x1 = ax.get_xlim()
+    y0, y1 = ax.get_ylim()
+    aspect = (y1 - y0) / max(x1 - x0, 1e-9)
+    fig.set_size_inches(8, min(8.0, max(2.6, 6.0 * aspect + 1.3)))
     fig.tight_layout()
     out.parent.mkdir(parents=True, exist_ok=True)
     fig.savefig(out, dpi=120)
