@@ -37,14 +37,16 @@ def _format(name: str):
 
 
 def _margin(text: str) -> float:
-    """argparse type of --margin-px: a finite number of pixels, 0 .. 10000
-    (planner_config_check's bounds)."""
+    """argparse type of --margin-px: pixels that the C's planner_config_check accepts."""
+    from ocu.firmware import PlannerConfig
+
     try:
         value = float(text)
+        PlannerConfig.default().replace(margin_px=value).to_c()
     except ValueError:
-        raise argparse.ArgumentTypeError(f"not a number: {text!r}") from None
-    if not 0.0 <= value <= 10000.0:
-        raise argparse.ArgumentTypeError(f"must be in 0 .. 10000 px, got {text}")
+        raise argparse.ArgumentTypeError(
+            f"{text!r} is not a box margin the planner accepts (px; range in docs/firmware.md)"
+        ) from None
     return value
 
 

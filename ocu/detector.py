@@ -68,10 +68,11 @@ BOX_CODER_WEIGHTS: tuple[float, float, float, float] = (10.0, 10.0, 5.0, 5.0)
 #: torchvision's clamp on dw, dh before exp(): an untrained or diverged head can
 #: emit huge deltas, and exp() of them would overflow to inf-sized boxes.
 BBOX_XFORM_CLIP: float = math.log(1000.0 / 16)
+#: Per-class NMS IoU, torchvision SSD's postprocess value.
+DEFAULT_NMS_IOU = 0.6
 #: Per class, at most this many candidates enter NMS (torchvision SSD's
 #: ``topk_candidates``): bounds the NMS cost when many anchors pass a low
 #: threshold, as with a poorly trained model.
-DEFAULT_NMS_IOU = 0.6  # per-class NMS IoU of torchvision's SSD postprocess
 DEFAULT_PRE_NMS_TOP_K: int = 400
 
 # (img - 127.5) / 127.5 for every uint8 value: one table look-up per frame

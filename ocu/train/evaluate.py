@@ -64,8 +64,6 @@ DEFAULT_JPEG_QUALITY = 80
 #: The paper's window: 10 consecutive frames.
 DEFAULT_WINDOW = 10
 GENERIC_CATEGORY = {"id": 1, "name": "obstacle", "supercategory": "obstacle"}
-#: Class-agnostic NMS IoU of the generic detector: the OnnxDetector's per-class one.
-GENERIC_NMS_IOU = DEFAULT_NMS_IOU
 
 
 def _coco_api() -> tuple[Any, Any]:
@@ -92,11 +90,12 @@ def _coco_from_dict(d: dict[str, Any]) -> Any:
 def merge_classes(
     gt: dict[str, Any],
     dets: Sequence[dict[str, Any]],
-    nms_iou: float | None = GENERIC_NMS_IOU,
+    nms_iou: float | None = DEFAULT_NMS_IOU,
 ) -> tuple[dict[str, Any], list[dict[str, Any]]]:
     """GT and detections with every category mapped to one generic obstacle.
     ``nms_iou``: the detections of each image then pass a class-agnostic NMS
-    at this IoU (None: every detection is kept, duplicates included)."""
+    at this IoU, by default the OnnxDetector's per-class one (None: every
+    detection is kept, duplicates included)."""
     g = dict(gt)
     g["annotations"] = [{**a, "category_id": 1} for a in gt["annotations"]]
     g["categories"] = [GENERIC_CATEGORY]
