@@ -125,7 +125,7 @@ int planner_observe_box(planner_t *p, float xm, float ym, float xM, float yM,
 
   float risk = 0.0f;
   if (critical) {
-    const float frac = (xM - xm) / w;
+    const float frac = (b - a) / w; /* the inflated width, unclipped */
     risk = clampf((frac - p->cfg.risk_min) / (p->cfg.risk_max - p->cfg.risk_min),
                   0.0f, 1.0f);
   }

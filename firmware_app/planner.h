@@ -6,8 +6,9 @@
  * turning away from the obstacle. The exact contract is the project's planner
  * specification; the points it decides where the paper is ambiguous are:
  *
- *  [decided] risk uses the detected (un-inflated) box width; the 20 px margin
- *            only widens the critical-FOV test and the left/right split.
+ *  [decided] risk uses the inflated box width, xM - xm + 2 margin_px, not
+ *            clipped to the image (contract revision 2: the paper's text
+ *            reads the risk off the inflated box).
  *  [decided] L == R (a box centred on the image) steers towards the current
  *            target: left if the last psi_r >= 0, right otherwise.
  *  [decided] with no critical obstacle the raw repulsive velocity is 0, so the
