@@ -105,12 +105,25 @@ $(BUILD)/arm/%.o: %.c $(CORE_HDR) | $(BUILD)/arm
 $(BUILD)/arm/sizes.o: target/sizes.c $(CORE_HDR) | $(BUILD)/arm
 	$(ARM_CC) $(ARM_CFLAGS) -I. -c $< -o $@
 
-arm: $(ARM_OBJ) $(BUILD)/arm/sizes.o
+# What the drone links of the core: the objects with --gc-sections from the
+# functions app_main.c calls (read from its source), so that the encoders and
+# decoders only the OCU and the simulator use are not counted.
+ARM_LD := $(ARM_PREFIX)ld
+LPAREN := (
+DRONE_ROOTS = $(sort $(shell grep -oE '\b(sm|planner|nav)_[a-z_]+[$(LPAREN)]' app_main.c | tr -d '$(LPAREN)'))
+
+$(BUILD)/arm/drone_core.o: $(ARM_OBJ) app_main.c
+	$(ARM_LD) -r --gc-sections $(addprefix -u ,$(DRONE_ROOTS)) -o $@ $(ARM_OBJ)
+
+arm: $(ARM_OBJ) $(BUILD)/arm/sizes.o $(BUILD)/arm/drone_core.o
 	@echo "== nanonav core, $(ARM_CC) $(ARM_CFLAGS)"
 	@$(ARM_SIZE) -t $(ARM_OBJ)
 	@$(ARM_SIZE) -t $(ARM_OBJ) | awk 'END { \
-	  printf "nanonav core flash (text+data): %d bytes (budget 6144)\n", $$1 + $$2; \
+	  printf "nanonav core objects (text+data): %d bytes\n", $$1 + $$2; \
 	  printf "nanonav core static RAM (data+bss): %d bytes\n", $$2 + $$3 }'
+	@$(ARM_SIZE) $(BUILD)/arm/drone_core.o | awk 'NR == 2 { \
+	  printf "nanonav core flash (text+data): %d bytes as the drone links it (budget 6144)\n", \
+	  $$1 + $$2 }'
 	@$(ARM_NM) -S -t d $(BUILD)/arm/sizes.o | awk '$$4 ~ /^nanonav_sizeof_/ { \
 	  sub(/^nanonav_sizeof_/, "", $$4); \
 	  printf "sizeof(%s) = %d bytes%s\n", $$4, $$2, ($$4 == "sm_t") ? " (budget 512)" : "" }'

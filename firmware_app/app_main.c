@@ -5,27 +5,37 @@
  * decides everything; this file only moves bytes and numbers:
  *   app channel -> sm_handle_packet,
  *   stateEstimate (log) -> sm_step every 10 ms -> commanderSetSetpoint,
+ *   decks, estimator, supervisor -> sm_set_checks (pre-flight and in-flight),
+ *   sm -> estimator reset, supervisor emergency stop,
  *   sm / planner -> STATE, POSE, PLAN on the app channel,
  *   PARAM group nanonav -> planner and state-machine configuration,
  *   LOG group nanonav <- the planner's outputs, for cfclient's plotter.
  *
- * Commander priority: COMMANDER_PRIORITY_HIGHLEVEL, the lowest active one.
- * The commander accepts a setpoint only at a priority >= the current one, so
- * a pilot's CRTP setpoints (cfclient or cflib, a gamepad) and an external
- * receiver always win over the app: taking over by hand needs no cooperation
- * from the app, which is what you want from an autonomous flyer in a lab.
- * Setpoints above HIGHLEVEL would also stop the high-level commander.
- * The cost: while a client streams CRTP setpoints (an input device selected
- * in cfclient), the app is overridden until that client sends
- * notifySetpointsStop.
+ * Commander priority: NANONAV_SETPOINT_PRIORITY, COMMANDER_PRIORITY_EXTRX (3)
+ * by default, as Bitcraze's own autonomous demos (push, wall following). It
+ * must be above COMMANDER_PRIORITY_HIGHLEVEL: the stabilizer asks the idle
+ * high-level commander for a setpoint on every step, and that one is the
+ * null setpoint at priority HIGHLEVEL, so an app at that priority is
+ * overwritten every time and the motors never start. Above CRTP (2), a
+ * cfclient or cflib setpoint stream cannot take over while the app flies; the
+ * operator stops the app through the OCU (STOP, EMERGENCY), and the app gives
+ * the commander back (commanderRelaxPriority) release_ms after every flight.
  *
- * Motors off: a zeroed setpoint_t is modeDisable on every axis with zero
- * thrust, the commander's own "null setpoint" (commander.c), which the
- * controller turns into stopped motors. It is re-sent every tick like any
- * setpoint, so the supervisor's setpoint watchdog never fires. The firmware's
- * emergency-stop path (crtpSupervisorSetEmergencyStop) is not used: it locks
- * the drone until a reboot, whereas the OCU may take off again after an
- * emergency stop (sm.h).
+ * Emergency: the supervisor's own emergency stop (param supervisor.stop), so
+ * that no setpoint of any priority can spin the motors again; the firmware
+ * keeps them locked until a reboot, and the app refuses a takeoff while the
+ * supervisor is locked (SM_RESULT_REFUSED_PREFLIGHT).
+ *
+ * Pre-flight: a takeoff needs a position source (a Flow, Lighthouse or Loco
+ * deck, or an external pose received in the last 500 ms) and a supervisor
+ * that can fly; the estimator is reset and its velocity variances must
+ * settle (spread below ESTIMATOR_SETTLED_SPREAD over ESTIMATOR_WINDOW_TICKS
+ * ticks, as cflib's wait_for_position_estimator) before the climb starts. In
+ * flight, a tumbled, crashed or locked supervisor ends the flight at once
+ * (SM_EVENT_CRASHED), so STATE never reports AIRBORNE with the motors off.
+ *
+ * Time: one clock, xTaskGetTickCount, for the packets and the tick, read
+ * when each happens; sm.c counts a packet newer than the tick as 0 ms old.
  */
 #include <math.h>
 #include <stdbool.h>
@@ -40,6 +50,7 @@
 #include "commander.h"
 #include "log.h"
 #include "param.h"
+#include "supervisor.h"
 
 #define DEBUG_MODULE "NANONAV"
 #include "debug.h"
@@ -50,13 +61,23 @@
 
 /* The control tick; sm.c's timeouts assume it is about 10 ms. */
 #define NANONAV_TICK_MS 10u
-#define NANONAV_PRIORITY COMMANDER_PRIORITY_HIGHLEVEL
+
+#ifndef NANONAV_SETPOINT_PRIORITY
+#define NANONAV_SETPOINT_PRIORITY COMMANDER_PRIORITY_EXTRX
+#endif
 
 /* Tuning limits of the PARAM group, tighter than planner_config_check's. */
 #define NANONAV_K_VEL_MAX 10.0f /* the paper sweeps 0.5 .. 2 */
 #define NANONAV_V_MAX_MAX 2.0f  /* m/s, far above the paper's 1 m/s */
 
-static sm_t sm; /* ~450 bytes: static, not on the 1.4 KB task stack */
+/* An external pose older than this is no position source, ms. */
+#define EXT_POSE_FRESH_MS 500u
+/* Estimator settled: each velocity variance spreads less than this... */
+#define ESTIMATOR_SETTLED_SPREAD 0.001f
+/* ...over this many ticks (0.5 s). */
+#define ESTIMATOR_WINDOW_TICKS 50
+
+static sm_t sm; /* ~470 bytes: static, not on the 1.4 KB task stack */
 
 /* PARAM nanonav: written by the param task, applied by this task. */
 static float pKVel;
@@ -78,8 +99,24 @@ static float logRisk;
 static uint8_t logState;
 static uint8_t logWaypoint;
 static uint8_t logFlags;
+static uint8_t logChecks;
+static uint16_t logRxOverflows;
+static uint16_t logTxDropped;
 
 static logVarId_t idX, idY, idZ, idYaw;
+static logVarId_t idVarPX, idVarPY, idVarPZ;
+static logVarId_t idExtPoseTick;
+static paramVarId_t idResetEstimation, idEmergencyStop;
+static paramVarId_t idFlowDeck, idFlow2Deck, idLighthouseDeck, idLocoDeck;
+
+/* The spread of the estimator's velocity variances over the current window. */
+typedef struct {
+  float lo[3], hi[3];
+  int samples;
+  bool settled; /* the last complete window was settled */
+} estimatorWatch_t;
+
+static estimatorWatch_t watch;
 
 /* Runs in the param task: only flag the change, never touch sm there. */
 static void onParamChanged(void) { paramsChanged = true; }
@@ -95,9 +132,28 @@ static void paramsFromConfig(void) {
   pLinkTimeoutMs = sm.cfg.link_timeout_ms;
 }
 
+/* Puts a rejected PARAM value back through the param module, which tells a
+ * connected cfclient (a direct write would leave it showing the bad value). */
+static void revertFloat(const char *name, float *param, float active) {
+  paramVarId_t id = paramGetVarId("nanonav", name);
+  if (*param != active && PARAM_VARID_IS_VALID(id)) {
+    paramSetFloat(id, active);
+  }
+  *param = active;
+}
+
+static void revertUint(const char *name, uint32_t *param, uint32_t active) {
+  paramVarId_t id = paramGetVarId("nanonav", name);
+  if (*param != active && PARAM_VARID_IS_VALID(id)) {
+    paramSetInt(id, (int)active);
+  }
+  *param = active;
+}
+
 /* Validates the PARAM values as a whole and applies them, or puts the
- * active values back into the params. A new height applies from the next
- * takeoff; the gains and timeouts at once. */
+ * active values back. The flag is cleared before the values are read, so a
+ * set that lands meanwhile raises it again and is applied next tick. A new
+ * height applies from the next takeoff; the gains and timeouts at once. */
 static void applyParams(void) {
   paramsChanged = false;
   planner_config_t pcfg = sm.planner.cfg;
@@ -116,10 +172,18 @@ static void applyParams(void) {
   if (ok) {
     (void)planner_set_config(&sm.planner, &pcfg);
     sm.cfg = scfg;
-  } else {
-    DEBUG_PRINT("nanonav: parameters out of range, kept the active ones\n");
+    return;
   }
-  paramsFromConfig();
+  DEBUG_PRINT("nanonav: parameters out of range, kept the active ones\n");
+  revertFloat("k_vel", &pKVel, sm.planner.cfg.k_vel);
+  revertFloat("alpha", &pAlpha, sm.planner.cfg.alpha);
+  revertFloat("beta", &pBeta, sm.planner.cfg.beta);
+  revertFloat("v_max", &pVMax, sm.planner.cfg.v_max);
+  revertFloat("margin_px", &pMarginPx, sm.planner.cfg.margin_px);
+  revertFloat("height", &pHeight, sm.cfg.takeoff_height);
+  revertUint("perc_to_ms", &pPerceptionTimeoutMs, sm.cfg.perception_timeout_ms);
+  revertUint("link_to_ms", &pLinkTimeoutMs, sm.cfg.link_timeout_ms);
+  paramsChanged = false; /* the reverts' own notifications change nothing */
 }
 
 static void readPose(sm_pose_t *pose) {
@@ -134,6 +198,95 @@ static void readPose(sm_pose_t *pose) {
     pose->x = pose->y = pose->z = pose->yaw_deg = NAN;
   }
 }
+
+/* ---- the firmware's checks (sm_set_checks) ---- */
+
+static bool deckPresent(paramVarId_t id) {
+  return PARAM_VARID_IS_VALID(id) && paramGetUint(id) != 0u;
+}
+
+static bool positioningPresent(TickType_t now) {
+  if (deckPresent(idFlowDeck) || deckPresent(idFlow2Deck) ||
+      deckPresent(idLighthouseDeck) || deckPresent(idLocoDeck)) {
+    return true;
+  }
+  if (!logVarIdIsValid(idExtPoseTick)) {
+    return false;
+  }
+  /* locSrvZ.tick: the low 16 bits of the tick of the last external position
+   * or pose; 0 until the first one arrives. */
+  uint16_t last = (uint16_t)logGetUint(idExtPoseTick);
+  uint16_t age = (uint16_t)((uint16_t)now - last);
+  return last != 0u && T2M(age) < EXT_POSE_FRESH_MS;
+}
+
+static void estimatorWatchRestart(void) {
+  watch.samples = 0;
+  watch.settled = false;
+}
+
+static void estimatorWatchUpdate(void) {
+  if (!(logVarIdIsValid(idVarPX) && logVarIdIsValid(idVarPY) && logVarIdIsValid(idVarPZ))) {
+    watch.settled = false; /* no Kalman estimator: no position to fly on */
+    return;
+  }
+  const float v[3] = {logGetFloat(idVarPX), logGetFloat(idVarPY), logGetFloat(idVarPZ)};
+  for (int i = 0; i < 3; i++) {
+    if (watch.samples == 0 || v[i] < watch.lo[i]) {
+      watch.lo[i] = v[i];
+    }
+    if (watch.samples == 0 || v[i] > watch.hi[i]) {
+      watch.hi[i] = v[i];
+    }
+  }
+  if (++watch.samples < ESTIMATOR_WINDOW_TICKS) {
+    return;
+  }
+  bool settled = true;
+  for (int i = 0; i < 3; i++) {
+    settled = settled && isfinite(watch.lo[i]) && isfinite(watch.hi[i]) &&
+              watch.hi[i] - watch.lo[i] < ESTIMATOR_SETTLED_SPREAD;
+  }
+  watch.settled = settled;
+  watch.samples = 0;
+}
+
+static bool supervisorHealthy(void) {
+  return supervisorCanFly() && !supervisorIsTumbled() && !supervisorIsLocked() &&
+         !supervisorIsCrashed();
+}
+
+static uint8_t readChecks(TickType_t now) {
+  estimatorWatchUpdate();
+  uint8_t checks = 0;
+  if (positioningPresent(now)) {
+    checks |= SM_CHECK_POSITIONING;
+  }
+  if (watch.settled) {
+    checks |= SM_CHECK_ESTIMATOR;
+  }
+  if (supervisorHealthy()) {
+    checks |= SM_CHECK_SUPERVISOR;
+  }
+  return checks;
+}
+
+/* What sm_step asks of the firmware besides a setpoint. */
+static void applyRequests(const sm_output_t *out, bool *emergencyLatched) {
+  if (out->reset_estimator) {
+    if (PARAM_VARID_IS_VALID(idResetEstimation)) {
+      paramSetInt(idResetEstimation, 1);
+    }
+    estimatorWatchRestart();
+  }
+  if (out->emergency && !*emergencyLatched && PARAM_VARID_IS_VALID(idEmergencyStop)) {
+    paramSetInt(idEmergencyStop, 1); /* the supervisor locks the motors */
+    DEBUG_PRINT("nanonav: emergency stop, motors locked until reboot\n");
+  }
+  *emergencyLatched = out->emergency;
+}
+
+/* ---- setpoints ---- */
 
 static void setPosition(setpoint_t *sp, const sm_output_t *out) {
   sp->mode.x = modeAbs;
@@ -175,14 +328,14 @@ static void applySetpoint(const sm_output_t *out, sm_setpoint_kind_t *last) {
       sp.attitudeRate.yaw = out->yaw_rate;
       break;
     case SM_SETPOINT_MOTORS_OFF:
-      break; /* the zeroed setpoint: motors off */
+      break; /* the zeroed setpoint is the commander's null setpoint */
     default:
       /* Unknown kind: hold where the state machine says, the safe action. */
       setPosition(&sp, out);
       break;
   }
   *last = out->setpoint;
-  commanderSetSetpoint(&sp, NANONAV_PRIORITY);
+  commanderSetSetpoint(&sp, NANONAV_SETPOINT_PRIORITY);
 }
 
 static void updateLog(const sm_output_t *out, const nav_state_t *st) {
@@ -194,6 +347,7 @@ static void updateLog(const sm_output_t *out, const nav_state_t *st) {
   logState = st->state;
   logWaypoint = st->waypoint_index;
   logFlags = st->flags;
+  logChecks = sm.checks;
 }
 
 /* STATE first: it is the one the OCU must not miss. */
@@ -201,23 +355,43 @@ static void sendTelemetry(uint32_t nowMs, const sm_pose_t *pose, const sm_output
   sm_downlink_t dl;
   sm_downlink(&sm, nowMs, pose, out, &dl);
   for (int i = 0; i < dl.count; i++) {
-    if (!appchannelSendDataPacket(dl.data[i], dl.len[i]) && i == 0 && out->send_state) {
-      sm.state_dirty = true; /* queue full: STATE goes again next tick */
+    if (!appchannelSendDataPacket(dl.data[i], dl.len[i])) {
+      logTxDropped++;
+      if (i == 0 && out->send_state) {
+        sm.state_dirty = true; /* queue full: STATE goes again next tick */
+      }
     }
   }
+}
+
+static void lookUpFirmwareVariables(void) {
+  idX = logGetVarId("stateEstimate", "x");
+  idY = logGetVarId("stateEstimate", "y");
+  idZ = logGetVarId("stateEstimate", "z");
+  idYaw = logGetVarId("stateEstimate", "yaw");
+  idVarPX = logGetVarId("kalman", "varPX");
+  idVarPY = logGetVarId("kalman", "varPY");
+  idVarPZ = logGetVarId("kalman", "varPZ");
+  idExtPoseTick = logGetVarId("locSrvZ", "tick");
+  idResetEstimation = paramGetVarId("kalman", "resetEstimation");
+  idEmergencyStop = paramGetVarId("supervisor", "stop");
+  idFlowDeck = paramGetVarId("deck", "bcFlow");
+  idFlow2Deck = paramGetVarId("deck", "bcFlow2");
+  idLighthouseDeck = paramGetVarId("deck", "bcLighthouse4");
+  idLocoDeck = paramGetVarId("deck", "bcDWM1000");
 }
 
 void appMain(void) {
   sm_init(&sm, NULL, NULL);
   paramsFromConfig();
-  idX = logGetVarId("stateEstimate", "x");
-  idY = logGetVarId("stateEstimate", "y");
-  idZ = logGetVarId("stateEstimate", "z");
-  idYaw = logGetVarId("stateEstimate", "yaw");
-  DEBUG_PRINT("nanonav: waiting for the OCU on the app channel\n");
+  lookUpFirmwareVariables();
+  estimatorWatchRestart();
+  DEBUG_PRINT("nanonav: waiting for the OCU on the app channel (setpoint priority %d)\n",
+              NANONAV_SETPOINT_PRIORITY);
 
   uint8_t rx[NAV_MTU];
   sm_setpoint_kind_t lastKind = SM_SETPOINT_NONE;
+  bool emergencyLatched = false;
   TickType_t nextTick = xTaskGetTickCount() + M2T(NANONAV_TICK_MS);
 
   for (;;) {
@@ -231,14 +405,23 @@ void appMain(void) {
       continue;
     }
 
-    const uint32_t nowMs = T2M(nextTick);
+    /* The tick runs at the time it actually runs: a late task must not make
+     * the packets it just read look newer than the step. */
+    const TickType_t now = xTaskGetTickCount();
+    const uint32_t nowMs = T2M(now);
+    if (appchannelHasOverflowOccurred()) {
+      logRxOverflows++;
+      DEBUG_PRINT("nanonav: app-channel receive queue overflowed (%u)\n", logRxOverflows);
+    }
     if (paramsChanged) {
       applyParams();
     }
+    sm_set_checks(&sm, readChecks(now));
     sm_pose_t pose;
     readPose(&pose);
     sm_output_t out;
     sm_step(&sm, nowMs, &pose, &out);
+    applyRequests(&out, &emergencyLatched);
     applySetpoint(&out, &lastKind);
 
     nav_state_t st;
@@ -263,8 +446,7 @@ PARAM_ADD_WITH_CALLBACK(PARAM_FLOAT, alpha, &pAlpha, onParamChanged)
 PARAM_ADD_WITH_CALLBACK(PARAM_FLOAT, beta, &pBeta, onParamChanged)
 /* Forward speed cap, m/s (0 .. 2). */
 PARAM_ADD_WITH_CALLBACK(PARAM_FLOAT, v_max, &pVMax, onParamChanged)
-/* Horizontal inflation of the box on each side, px (the paper's 20; wider
- * keeps a jittery detector's box critical longer, docs/experiments.md). */
+/* Horizontal inflation of the box on each side, px (the paper's 20). */
 PARAM_ADD_WITH_CALLBACK(PARAM_FLOAT, margin_px, &pMarginPx, onParamChanged)
 /* Flight height of the next takeoff without an explicit height, m. */
 PARAM_ADD_WITH_CALLBACK(PARAM_FLOAT, height, &pHeight, onParamChanged)
@@ -291,4 +473,10 @@ LOG_ADD(LOG_UINT8, state, &logState)
 LOG_ADD(LOG_UINT8, wp, &logWaypoint)
 /* SM_FLAG_* bits. */
 LOG_ADD(LOG_UINT8, flags, &logFlags)
+/* SM_CHECK_* bits: positioning 1, estimator settled 2, supervisor healthy 4. */
+LOG_ADD(LOG_UINT8, checks, &logChecks)
+/* App-channel receive-queue overflows (uplink packets lost on board). */
+LOG_ADD(LOG_UINT16, rxOvf, &logRxOverflows)
+/* Downlink packets the radio queue had no room for. */
+LOG_ADD(LOG_UINT16, txDrop, &logTxDropped)
 LOG_GROUP_STOP(nanonav)

@@ -11,8 +11,14 @@
 #define SM_MIN_HEIGHT 0.1f
 #define SM_MAX_HEIGHT 2.0f
 
-/* Milliseconds since `since` on a wrapping clock. */
-static uint32_t elapsed_ms(uint32_t now, uint32_t since) { return now - since; }
+/* Milliseconds since `since` on a wrapping clock; 0 if `since` is later than
+ * `now`. The firmware stamps a packet when it arrives and runs the tick on its
+ * schedule, so a packet may be a few ms newer than the tick that reads it:
+ * that is no timeout, and must not wrap into one. */
+static uint32_t elapsed_ms(uint32_t now, uint32_t since) {
+  int32_t d = (int32_t)(now - since);
+  return d > 0 ? (uint32_t)d : 0u;
+}
 
 static float seconds(uint32_t ms) { return (float)ms * 0.001f; }
 
@@ -43,6 +49,8 @@ void sm_config_default(sm_config_t *cfg) {
   cfg->link_timeout_ms = 3000;
   cfg->land_settle_ms = 2000;
   cfg->state_period_ms = 250;
+  cfg->preflight_timeout_ms = 3000;
+  cfg->release_ms = 500;
 }
 
 int sm_config_check(const sm_config_t *cfg) {
@@ -59,7 +67,7 @@ int sm_config_check(const sm_config_t *cfg) {
     }
   }
   bool ok = cfg->perception_timeout_ms > 0 && cfg->link_timeout_ms > 0 &&
-            cfg->state_period_ms > 0;
+            cfg->state_period_ms > 0 && cfg->preflight_timeout_ms > 0;
   return ok ? SM_OK : SM_ERR_INVALID;
 }
 
@@ -74,7 +82,12 @@ void sm_init(sm_t *sm, const sm_config_t *cfg, const planner_config_t *pcfg) {
   sm->state = SM_STATE_GROUND;
   sm->target_height = sm->cfg.takeoff_height;
   sm->last_cmd_result = SM_RESULT_NONE;
+  sm->checks = SM_CHECKS_ALL;
   sm->state_dirty = true; /* announce the boot state */
+}
+
+void sm_set_checks(sm_t *sm, uint8_t checks) {
+  sm->checks = (uint8_t)(checks & SM_CHECKS_ALL);
 }
 
 /* ---- transitions started by the OCU or by a failsafe ---- */
@@ -89,34 +102,58 @@ static void begin_landing(sm_t *sm, uint32_t now_ms) {
   sm->state_dirty = true;
 }
 
-static void emergency_stop(sm_t *sm) {
+/* Motors off at once, from any state: the flight (if any) is over. */
+static void cut_motors(sm_t *sm, uint32_t now_ms) {
+  if (sm->airborne || sm->climbing || sm->state != SM_STATE_GROUND) {
+    sm->ground_since_ms = now_ms;
+  }
   sm->state = SM_STATE_GROUND;
   sm->climbing = false;
   sm->airborne = false;
+  sm->preflight = false;
   sm->perception_hold = false;
+}
+
+static void emergency_stop(sm_t *sm, uint32_t now_ms) {
+  cut_motors(sm, now_ms);
+  sm->ground_since_ms = now_ms; /* motors off for release_ms, even on the ground */
   sm->emergency = true;
   emit(sm, SM_EVENT_EMERGENCY_STOP);
+}
+
+/* The climb of a takeoff, once the pre-flight checks passed. */
+static void begin_climb(sm_t *sm, uint32_t now_ms) {
+  sm->preflight = false;
+  sm->climbing = true;
+  sm->airborne = true;
+  sm->has_flown = true;
+  sm->phase_start_ms = now_ms;
+  sm->ramp_z = ramp_start(sm->last_pose.z);
+  sm->hold = sm->last_pose;
+  sm->state_dirty = true;
 }
 
 static sm_result_t apply_command(sm_t *sm, uint32_t now_ms,
                                  const nav_command_t *cmd) {
   switch (cmd->command) {
   case NAV_CMD_TAKEOFF: {
-    if (sm->state != SM_STATE_GROUND || sm->climbing) {
+    if (sm->state != SM_STATE_GROUND || sm->climbing || sm->preflight) {
       return SM_RESULT_REFUSED_STATE;
     }
     float height = cmd->arg == 0.0f ? sm->cfg.takeoff_height : cmd->arg;
     if (!(height >= SM_MIN_HEIGHT && height <= SM_MAX_HEIGHT)) {
       return SM_RESULT_REFUSED_ARG;
     }
+    const uint8_t needed = SM_CHECK_POSITIONING | SM_CHECK_SUPERVISOR;
+    if ((sm->checks & needed) != needed) {
+      return SM_RESULT_REFUSED_PREFLIGHT;
+    }
     sm->target_height = height;
-    sm->climbing = true;
-    sm->airborne = true;
     sm->emergency = false;
-    sm->has_flown = true;
+    sm->crashed = false;
+    sm->preflight = true; /* sm_step resets the estimator, then climbs */
+    sm->reset_sent = false;
     sm->phase_start_ms = now_ms;
-    sm->ramp_z = ramp_start(sm->last_pose.z);
-    sm->hold = sm->last_pose;
     return SM_RESULT_ACCEPTED;
   }
   case NAV_CMD_START:
@@ -131,6 +168,10 @@ static sm_result_t apply_command(sm_t *sm, uint32_t now_ms,
     sm->last_detection_ms = now_ms; /* perception gets its full timeout */
     return SM_RESULT_ACCEPTED;
   case NAV_CMD_STOP:
+    if (sm->preflight) {
+      sm->preflight = false; /* still on the ground: nothing to land */
+      return SM_RESULT_ACCEPTED;
+    }
     if (!(sm->climbing || sm->state == SM_STATE_HOVERING ||
           sm->state == SM_STATE_READY)) {
       return SM_RESULT_REFUSED_STATE;
@@ -146,7 +187,7 @@ static sm_result_t apply_command(sm_t *sm, uint32_t now_ms,
 static void handle_command(sm_t *sm, uint32_t now_ms, const nav_command_t *cmd) {
   if (cmd->command == NAV_CMD_EMERGENCY) {
     /* Always obeyed, repeats included: cutting the motors twice is harmless. */
-    emergency_stop(sm);
+    emergency_stop(sm, now_ms);
     sm->last_cmd_seq = cmd->seq;
     sm->have_cmd = true;
     sm->last_cmd_result = SM_RESULT_ACCEPTED;
@@ -304,6 +345,24 @@ void sm_step(sm_t *sm, uint32_t now_ms, const sm_pose_t *pose,
   out->plan.done = sm->planner.done;
 
   /* Handle transitions. */
+  if (sm->airborne && !(sm->checks & SM_CHECK_SUPERVISOR)) {
+    /* Tumbled, crashed or locked: the supervisor has the motors already;
+     * landing is no longer possible, so stop asking for thrust. */
+    cut_motors(sm, now_ms);
+    sm->crashed = true;
+    emit(sm, SM_EVENT_CRASHED);
+  }
+  if (sm->preflight) {
+    if (!sm->reset_sent) {
+      out->reset_estimator = true; /* the checks seen next tick follow it */
+      sm->reset_sent = true;
+    } else if ((sm->checks & SM_CHECKS_ALL) == SM_CHECKS_ALL) {
+      begin_climb(sm, now_ms);
+    } else if (elapsed_ms(now_ms, sm->phase_start_ms) > sm->cfg.preflight_timeout_ms) {
+      sm->preflight = false;
+      emit(sm, SM_EVENT_PREFLIGHT_FAILED);
+    }
+  }
   if (sm->airborne && sm->state != SM_STATE_STOPPING &&
       elapsed_ms(now_ms, sm->last_uplink_ms) > sm->cfg.link_timeout_ms) {
     begin_landing(sm, now_ms);
@@ -323,8 +382,7 @@ void sm_step(sm_t *sm, uint32_t now_ms, const sm_pose_t *pose,
     float limit_s = sm->ramp_z / sm->cfg.land_rate + seconds(sm->cfg.land_settle_ms);
     if (now_pose->z <= sm->cfg.landed_height ||
         seconds(elapsed_ms(now_ms, sm->phase_start_ms)) > limit_s) {
-      sm->state = SM_STATE_GROUND;
-      sm->airborne = false;
+      cut_motors(sm, now_ms);
       emit(sm, SM_EVENT_LANDED);
     }
   }
@@ -362,10 +420,12 @@ void sm_step(sm_t *sm, uint32_t now_ms, const sm_pose_t *pose,
       set_position(out, SM_SETPOINT_CLIMB, &sm->hold,
                    z < sm->target_height ? z : sm->target_height);
     } else {
-      /* Before the first flight the app leaves the commander alone; after a
-       * landing or an emergency it keeps the motors off. */
-      out->setpoint = (sm->emergency || sm->has_flown) ? SM_SETPOINT_MOTORS_OFF
-                                                       : SM_SETPOINT_NONE;
+      /* After a landing, a crash or an emergency the motors are held off
+       * for release_ms, then the commander is given back (NONE), as before
+       * the first flight and during the pre-flight checks. */
+      bool ending = (sm->has_flown || sm->emergency) && !sm->preflight &&
+                    elapsed_ms(now_ms, sm->ground_since_ms) < sm->cfg.release_ms;
+      out->setpoint = ending ? SM_SETPOINT_MOTORS_OFF : SM_SETPOINT_NONE;
     }
     break;
   case SM_STATE_HOVERING:
@@ -391,6 +451,7 @@ void sm_step(sm_t *sm, uint32_t now_ms, const sm_pose_t *pose,
     break;
   }
 
+  out->emergency = sm->emergency;
   if (elapsed_ms(now_ms, sm->last_state_ms) >= sm->cfg.state_period_ms) {
     sm->state_dirty = true; /* heartbeat: a lost STATE is repaired */
   }
@@ -413,7 +474,9 @@ void sm_state_message(const sm_t *sm, uint32_t now_ms, nav_state_t *msg) {
   msg->flags = (uint8_t)((sm->airborne ? SM_FLAG_AIRBORNE : 0) |
                          (sm->perception_hold ? SM_FLAG_PERCEPTION_HOLD : 0) |
                          (sm->planner.done ? SM_FLAG_PLAN_DONE : 0) |
-                         (sm->emergency ? SM_FLAG_EMERGENCY : 0));
+                         (sm->emergency ? SM_FLAG_EMERGENCY : 0) |
+                         (sm->preflight ? SM_FLAG_PREFLIGHT : 0) |
+                         (sm->crashed ? SM_FLAG_CRASHED : 0));
   msg->rx_errors = sm->rx_errors;
   msg->time_ms = now_ms;
 }

@@ -15,6 +15,14 @@
  *  - no DETECTION for perception_timeout_ms while ready: hold position (the
  *    planner must not fly blind); it resumes with the next DETECTION.
  *  - no valid uplink packet at all for link_timeout_ms while airborne: land.
+ *  - the firmware's supervisor tumbled, crashed or locked while airborne
+ *    (sm_set_checks): motors off, ground, SM_EVENT_CRASHED.
+ * Pre-flight (sm_set_checks): a TAKEOFF is refused without a position source
+ * or with the supervisor in a fault state; an accepted one first asks for an
+ * estimator reset (sm_output_t.reset_estimator) and climbs only once the
+ * estimator has settled, or gives up after preflight_timeout_ms.
+ * Times are the caller's clock; a packet stamped a little after the tick that
+ * reads it (the firmware task ran late) counts as 0 ms old, never as 49 days.
  * A command that is not valid in the current state is refused: nothing
  * changes, and STATE reports SM_RESULT_REFUSED_STATE for its sequence number.
  */
@@ -38,12 +46,12 @@ typedef enum {
 
 /* What app_main.c must command on this tick. */
 typedef enum {
-  SM_SETPOINT_NONE = 0,       /* send nothing: the app leaves the commander alone */
+  SM_SETPOINT_NONE = 0,       /* send nothing: the commander is given back */
   SM_SETPOINT_CLIMB = 1,      /* position (x, y, z, yaw), z ramping up */
   SM_SETPOINT_HOLD = 2,       /* position (x, y, z, yaw) */
   SM_SETPOINT_VELOCITY = 3,   /* body velocity (vx, vy), yaw rate, height z */
   SM_SETPOINT_LAND = 4,       /* position (x, y, z, yaw), z ramping down */
-  SM_SETPOINT_MOTORS_OFF = 5  /* stop the motors (emergency, or landed) */
+  SM_SETPOINT_MOTORS_OFF = 5  /* stop the motors (release_ms after a flight) */
 } sm_setpoint_kind_t;
 
 /* Events, reported in STATE (the latest one and a running count). */
@@ -60,7 +68,9 @@ typedef enum {
   SM_EVENT_LINK_LOST = 9,         /* failsafe: landing */
   SM_EVENT_EMERGENCY_STOP = 10,
   SM_EVENT_PLAN_LOADED = 11,      /* all chunks of a plan arrived */
-  SM_EVENT_PLAN_REFUSED = 12      /* a plan too long, or sent while ready */
+  SM_EVENT_PLAN_REFUSED = 12,     /* a plan too long, or sent while ready */
+  SM_EVENT_PREFLIGHT_FAILED = 13, /* the estimator did not settle: no takeoff */
+  SM_EVENT_CRASHED = 14           /* supervisor fault in flight: motors off */
 } sm_event_t;
 
 /* STATE.last_cmd_result */
@@ -69,7 +79,9 @@ typedef enum {
   SM_RESULT_ACCEPTED = 1,
   SM_RESULT_REFUSED_STATE = 2,  /* not valid in the current state */
   SM_RESULT_REFUSED_NO_PLAN = 3,/* start without a loaded plan */
-  SM_RESULT_REFUSED_ARG = 4     /* takeoff height out of range */
+  SM_RESULT_REFUSED_ARG = 4,    /* takeoff height out of range */
+  SM_RESULT_REFUSED_PREFLIGHT = 5 /* takeoff: no position source, or the
+                                     supervisor is locked, tumbled or crashed */
 } sm_result_t;
 
 /* Status codes of sm_config_check. */
@@ -81,6 +93,14 @@ typedef enum {
 #define SM_FLAG_PERCEPTION_HOLD 2 /* holding: no detection for too long */
 #define SM_FLAG_PLAN_DONE 4       /* final waypoint reached */
 #define SM_FLAG_EMERGENCY 8       /* emergency stop latched until takeoff */
+#define SM_FLAG_PREFLIGHT 16      /* takeoff accepted, the estimator settling */
+#define SM_FLAG_CRASHED 32        /* the last flight ended in a supervisor fault */
+
+/* sm_set_checks bits: what the firmware around the app reports each tick. */
+#define SM_CHECK_POSITIONING 1 /* a position source: Flow deck, external pose */
+#define SM_CHECK_ESTIMATOR 2   /* the estimator's position variance has settled */
+#define SM_CHECK_SUPERVISOR 4  /* the supervisor is not locked, tumbled, crashed */
+#define SM_CHECKS_ALL 7
 
 typedef struct {
   float takeoff_height;       /* nominal flight height, m (0.3) */
@@ -94,6 +114,9 @@ typedef struct {
                                  longest wait for the estimate to agree before
                                  the motors stop anyway */
   uint32_t state_period_ms;   /* STATE heartbeat even without a change */
+  uint32_t preflight_timeout_ms; /* longest wait for the estimator (3000) */
+  uint32_t release_ms;        /* motors off this long after a flight ends,
+                                 then the commander is given back (500) */
 } sm_config_t;
 
 typedef struct {
@@ -107,6 +130,8 @@ typedef struct {
   float vx, vy, yaw_rate; /* VELOCITY: body frame, m/s and deg/s (+ = left) */
   planner_output_t plan;  /* this tick's planner output (zeros unless READY) */
   bool send_state;        /* something changed, or the heartbeat is due */
+  bool reset_estimator;   /* reset the state estimator now (pre-flight) */
+  bool emergency;         /* an emergency stop is latched: lock the motors */
 } sm_output_t;
 
 /* Up to three packets a tick (see sm_downlink). */
@@ -128,9 +153,13 @@ typedef struct {
   bool airborne;        /* motors running */
   bool emergency;       /* latched until the next takeoff */
   bool perception_hold; /* ready, holding for lack of detections */
-  bool has_flown;       /* ground after a flight: keep the motors off */
+  bool has_flown;       /* a takeoff climbed since boot */
   bool have_cmd;        /* last_cmd_seq is valid */
   bool state_dirty;     /* STATE must go out on the next step */
+  bool preflight;       /* takeoff accepted, waiting for the estimator */
+  bool reset_sent;      /* the pre-flight estimator reset went out */
+  bool crashed;         /* the last flight ended in a supervisor fault */
+  uint8_t checks;       /* SM_CHECK_* bits of the last sm_set_checks */
   uint8_t last_event;
   uint8_t last_cmd_result;
   uint16_t last_cmd_seq;
@@ -140,7 +169,8 @@ typedef struct {
   uint32_t last_detection_ms;  /* any valid DETECTION */
   uint32_t last_state_ms;      /* the last STATE heartbeat */
   uint32_t last_plan_ms;       /* the last PLAN telemetry */
-  uint32_t phase_start_ms;     /* start of the climb or the landing */
+  uint32_t phase_start_ms;     /* start of the pre-flight, climb or landing */
+  uint32_t ground_since_ms;    /* when the last flight ended */
   uint32_t last_frame_seq;     /* the last frame observed */
   bool clock_started;          /* the times above are valid */
   float target_height;         /* height of this flight, m */
@@ -164,6 +194,11 @@ int sm_config_check(const sm_config_t *cfg);
 /* Ground, no plan. An invalid sm configuration is replaced by the defaults;
  * pcfg may be NULL for the planner's defaults. */
 void sm_init(sm_t *sm, const sm_config_t *cfg, const planner_config_t *pcfg);
+
+/* The firmware's pre-flight and in-flight checks (SM_CHECK_* bits), read by
+ * the next sm_step and by TAKEOFF. sm_init starts with SM_CHECKS_ALL, for a
+ * caller with no firmware around it (the kinematic simulator). */
+void sm_set_checks(sm_t *sm, uint8_t checks);
 
 /* Feeds one uplink app-channel packet received at now_ms. Returns NAV_OK, or
  * a NAV_ERR_* code for a malformed packet, which changes nothing but the

@@ -66,6 +66,8 @@ class Event(enum.IntEnum):
     EMERGENCY_STOP = lib.SM_EVENT_EMERGENCY_STOP
     PLAN_LOADED = lib.SM_EVENT_PLAN_LOADED
     PLAN_REFUSED = lib.SM_EVENT_PLAN_REFUSED
+    PREFLIGHT_FAILED = lib.SM_EVENT_PREFLIGHT_FAILED
+    CRASHED = lib.SM_EVENT_CRASHED
 
 
 class CommandResult(enum.IntEnum):
@@ -76,6 +78,7 @@ class CommandResult(enum.IntEnum):
     REFUSED_STATE = lib.SM_RESULT_REFUSED_STATE
     REFUSED_NO_PLAN = lib.SM_RESULT_REFUSED_NO_PLAN
     REFUSED_ARG = lib.SM_RESULT_REFUSED_ARG
+    REFUSED_PREFLIGHT = lib.SM_RESULT_REFUSED_PREFLIGHT
 
 
 class StateFlag(enum.IntFlag):
@@ -85,6 +88,17 @@ class StateFlag(enum.IntFlag):
     PERCEPTION_HOLD = lib.SM_FLAG_PERCEPTION_HOLD
     PLAN_DONE = lib.SM_FLAG_PLAN_DONE
     EMERGENCY = lib.SM_FLAG_EMERGENCY
+    PREFLIGHT = lib.SM_FLAG_PREFLIGHT
+    CRASHED = lib.SM_FLAG_CRASHED
+
+
+class Check(enum.IntFlag):
+    """sm_set_checks bits: the firmware's pre-flight and in-flight checks."""
+
+    POSITIONING = lib.SM_CHECK_POSITIONING
+    ESTIMATOR = lib.SM_CHECK_ESTIMATOR
+    SUPERVISOR = lib.SM_CHECK_SUPERVISOR
+    ALL = lib.SM_CHECKS_ALL
 
 
 @dataclass(frozen=True)
@@ -195,6 +209,8 @@ class SmConfig:
     link_timeout_ms: int
     land_settle_ms: int
     state_period_ms: int
+    preflight_timeout_ms: int
+    release_ms: int
 
     @classmethod
     def default(cls) -> SmConfig:
@@ -236,6 +252,8 @@ class SmOutput:
     yaw_rate: float
     plan: PlannerOutput
     send_state: bool
+    reset_estimator: bool = False
+    emergency: bool = False
 
 
 class StateMachine:
@@ -262,6 +280,10 @@ class StateMachine:
         """
         return int(lib.sm_handle_packet(self._sm, now_ms & 0xFFFFFFFF, data, len(data)))
 
+    def set_checks(self, checks: Check | int) -> None:
+        """The firmware's checks for the next step and TAKEOFF (Check bits)."""
+        lib.sm_set_checks(self._sm, int(checks) & 0xFF)
+
     def step(self, now_ms: int, pose: Pose) -> SmOutput:
         p = self._pose
         p.x, p.y, p.z, p.yaw_deg = pose.x, pose.y, pose.z, pose.yaw_deg
@@ -278,6 +300,8 @@ class StateMachine:
             yaw_rate=o.yaw_rate,
             plan=struct_to_dataclass(PlannerOutput, o.plan),
             send_state=bool(o.send_state),
+            reset_estimator=bool(o.reset_estimator),
+            emergency=bool(o.emergency),
         )
 
     def downlink(self, now_ms: int) -> list[bytes]:

@@ -31,7 +31,7 @@ def test_empty_room_flies_straight_to_b():
     empty = dataclasses.replace(LARGE, obstacles=())
     out = run_lockstep(RunConfig(scenario=empty, seed=0))
     assert out.success and not out.collided
-    assert 3.85 < out.path_m < 4.4  # straight, give or take drift and the landing
+    assert 3.8 < out.path_m < 4.4  # straight (B less the 0.1 m radius), give or take drift
     names = [name for _, name in out.events]
     assert names.index("HOVERING") < names.index("FINAL_REACHED") < names.index("LANDED")
 
@@ -39,7 +39,7 @@ def test_empty_room_flies_straight_to_b():
 def test_paper_large_obstacle_is_avoided():
     out = run_lockstep(RunConfig(scenario=LARGE, k_vel=1.5, seed=0))
     assert out.success and not out.collided
-    assert out.path_m > 4.3  # it went around
+    assert out.path_m > 4.1  # it went around (straight to the radius: 3.9)
     assert 4000 < out.completion_ms < 12000
     assert out.frames > 40 and out.detections_sent == out.frames
 

@@ -22,6 +22,7 @@ from ocu.firmware import (
     StateFlag,
     StateMachine,
 )
+from ocu.firmware import Check
 from ocu.protocol import Command, CommandKind, Detection, ObstacleClass, waypoint_chunks
 from ocu.protocol import State as StateMsg
 
@@ -127,9 +128,16 @@ def test_takeoff_climbs_then_hovers_at_the_nominal_height():
     d = Drone()
     assert d.command(CommandKind.TAKEOFF) == 0
     assert d.sm.last_command[1] == CommandResult.ACCEPTED
+    out = d.tick()  # the pre-flight tick: the estimator is reset first
+    assert out.reset_estimator and out.setpoint == Setpoint.NONE
+    assert StateFlag.PREFLIGHT in StateFlag(d.state_msg().flags)
+    assert not d.sm.climbing
     out = d.tick()
     assert d.sm.state == State.GROUND and d.sm.climbing
+    assert not out.reset_estimator
     assert out.setpoint == Setpoint.CLIMB
+    assert out.z == 0.0  # the ramp starts at the estimated height
+    out = d.tick()
     assert 0.0 < out.z < 0.3  # a ramp, not a jump
     d.until(lambda d: d.sm.state == State.HOVERING)
     assert d.sm.last_event == Event.HOVERING
@@ -148,6 +156,7 @@ def test_takeoff_climbs_then_hovers_at_the_nominal_height():
         {"landed_height": 0.2},  # above the lowest flight height
         {"climb_rate": math.nan},
         {"link_timeout_ms": 0},
+        {"preflight_timeout_ms": 0},
     ],
 )
 def test_invalid_configuration_is_refused(change):
@@ -485,3 +494,133 @@ def test_random_packets_never_corrupt_the_machine(packet):
         assert _without_rx_errors(d.sm) == before
     out = d.tick()
     assert all(math.isfinite(v) for v in (out.x, out.y, out.z, out.vx, out.yaw_rate))
+
+
+# -- the firmware around the app: checks, estimator reset, commander release
+
+
+def test_a_packet_stamped_after_the_tick_is_no_link_loss():
+    # The firmware stamps a packet when it arrives; a task that runs its tick a
+    # little late then steps with a time before that stamp. Before the fix the
+    # difference wrapped to ~49 days and the drone landed (LINK_LOST).
+    d = hovering_drone()
+    d.now += TICK_MS
+    d.detect_none(d.now)  # received at t ...
+    out = d.sm.step(d.now - 3, d.pose)  # ... the tick that reads it, 3 ms earlier
+    assert d.sm.state == State.HOVERING and out.setpoint == Setpoint.HOLD
+    assert d.sm.last_event != Event.LINK_LOST
+
+
+def test_a_detection_stamped_after_the_tick_is_no_perception_loss():
+    d = ready_drone()
+    d.now += TICK_MS
+    d.detect_none(d.now)
+    d.sm.step(d.now - 5, d.pose)
+    assert StateFlag.PERCEPTION_HOLD not in StateFlag(d.state_msg().flags)
+    assert d.sm.last_event != Event.PERCEPTION_LOST
+
+
+@pytest.mark.parametrize(
+    "checks", [Check.ESTIMATOR | Check.SUPERVISOR, Check.POSITIONING | Check.ESTIMATOR]
+)
+def test_takeoff_is_refused_without_a_position_source_or_a_healthy_supervisor(checks):
+    d = Drone()
+    d.sm.set_checks(checks)
+    before = d.sm.snapshot()
+    assert d.command(CommandKind.TAKEOFF) == 0
+    assert d.sm.last_command[1] == CommandResult.REFUSED_PREFLIGHT
+    assert d.sm.last_event == Event.COMMAND_REFUSED
+    out = d.tick()
+    assert out.setpoint == Setpoint.NONE and not out.reset_estimator
+    assert not d.sm.climbing and d.sm.state == State.GROUND
+    assert len(before) == len(d.sm.snapshot())
+
+
+def test_takeoff_resets_the_estimator_and_climbs_once_it_settles():
+    d = Drone()
+    d.sm.set_checks(Check.POSITIONING | Check.SUPERVISOR)  # not settled yet
+    assert d.command(CommandKind.TAKEOFF) == 0
+    assert d.sm.last_command[1] == CommandResult.ACCEPTED
+    out = d.tick()
+    assert out.reset_estimator and out.setpoint == Setpoint.NONE
+    for _ in range(50):  # settling: no thrust, no second reset
+        out = d.tick()
+        assert out.setpoint == Setpoint.NONE and not out.reset_estimator
+        assert StateFlag.PREFLIGHT in StateFlag(d.state_msg().flags)
+        assert StateFlag.AIRBORNE not in StateFlag(d.state_msg().flags)
+    d.sm.set_checks(Check.ALL)
+    out = d.tick()
+    assert out.setpoint == Setpoint.CLIMB and d.sm.climbing
+    assert StateFlag.PREFLIGHT not in StateFlag(d.state_msg().flags)
+    d.until(lambda d: d.sm.state == State.HOVERING)
+
+
+def test_takeoff_gives_up_when_the_estimator_never_settles():
+    d = Drone()
+    d.sm.set_checks(Check.POSITIONING | Check.SUPERVISOR)
+    d.command(CommandKind.TAKEOFF)
+    limit = SmConfig.default().preflight_timeout_ms
+    t0 = d.now
+    d.until(lambda d: d.sm.last_event == Event.PREFLIGHT_FAILED, limit_ms=limit + 100)
+    assert d.now - t0 > limit - TICK_MS
+    assert d.tick().setpoint == Setpoint.NONE
+    assert StateFlag.PREFLIGHT not in StateFlag(d.state_msg().flags)
+    d.sm.set_checks(Check.ALL)  # a new takeoff may follow
+    assert d.command(CommandKind.TAKEOFF) == 0
+    assert d.sm.last_command[1] == CommandResult.ACCEPTED
+
+
+def test_stop_during_the_preflight_cancels_the_takeoff():
+    d = Drone()
+    d.sm.set_checks(Check.POSITIONING | Check.SUPERVISOR)
+    d.command(CommandKind.TAKEOFF)
+    d.tick(3)
+    assert d.command(CommandKind.STOP) == 0
+    assert d.sm.last_command[1] == CommandResult.ACCEPTED
+    d.sm.set_checks(Check.ALL)
+    assert d.tick(5).setpoint == Setpoint.NONE
+    assert not d.sm.climbing and d.sm.state == State.GROUND
+
+
+@pytest.mark.parametrize("start", ["climbing", "hovering", "ready", "stopping"])
+def test_a_supervisor_fault_in_flight_cuts_the_motors(start):
+    d = _make(start)
+    d.sm.set_checks(Check.POSITIONING | Check.ESTIMATOR)  # tumbled, crashed or locked
+    out = d.tick()
+    assert d.sm.state == State.GROUND and out.setpoint == Setpoint.MOTORS_OFF
+    assert d.sm.last_event == Event.CRASHED
+    flags = StateFlag(d.state_msg().flags)
+    assert StateFlag.CRASHED in flags and StateFlag.AIRBORNE not in flags
+
+
+@pytest.mark.parametrize("end", ["landed", "emergency", "crash"])
+def test_the_commander_is_given_back_after_every_flight(end):
+    # MOTORS_OFF for release_ms, then NONE: app_main.c relaxes the commander's
+    # priority, so a high-level-commander or cfclient flight works afterwards.
+    d = hovering_drone()
+    if end == "landed":
+        d.command(CommandKind.STOP)
+        d.until(lambda d: d.sm.state == State.GROUND)
+    elif end == "emergency":
+        d.command(CommandKind.EMERGENCY)
+        assert d.tick().emergency
+    else:
+        d.sm.set_checks(Check.POSITIONING)
+        d.tick()
+    t0 = d.now
+    release = SmConfig.default().release_ms
+    kinds = []
+    while d.now - t0 < release + 100:
+        kinds.append((d.now - t0, d.tick().setpoint))
+    off = [t for t, k in kinds if k == Setpoint.MOTORS_OFF]
+    assert off and max(off) <= release
+    assert all(k == Setpoint.NONE for t, k in kinds if t > release)
+
+
+def test_emergency_asks_the_firmware_to_lock_the_motors_until_takeoff():
+    d = hovering_drone()
+    assert not d.last.emergency
+    d.command(CommandKind.EMERGENCY)
+    assert all(d.tick().emergency for _ in range(100))  # latched
+    assert d.command(CommandKind.TAKEOFF) == 0
+    assert not d.tick().emergency
