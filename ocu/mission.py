@@ -45,6 +45,12 @@ COMMAND_PERIOD_S = 0.1
 KEEPALIVE_PERIOD_S = 0.5
 
 
+def _takeoff_failed(s: StateMsg) -> bool:
+    """The drone gave the takeoff up: its estimator never settled, or its
+    supervisor stopped it (tumbled, locked) before it reached the height."""
+    return s.event in (Event.PREFLIGHT_FAILED, Event.CRASHED) or bool(s.flags & StateFlag.CRASHED)
+
+
 class MissionError(RuntimeError):
     """The mission cannot go on (a refusal, a timeout, a lost link)."""
 
@@ -344,9 +350,13 @@ class Mission:
                 )
             await self._upload_plan()
             await self._command(CommandKind.TAKEOFF, self.height)
-            await self.drone.wait_for(
-                lambda s: s.state == State.HOVERING, self.timeouts.takeoff, "hovering"
+            s = await self.drone.wait_for(
+                lambda s: s.state == State.HOVERING or _takeoff_failed(s),
+                self.timeouts.takeoff,
+                "hovering",
             )
+            if s.state != State.HOVERING:
+                raise MissionError(f"the takeoff failed: {Event(s.event).name.lower()}")
             await self._command(CommandKind.START)
             started = time.monotonic()
             await self.drone.wait_for(
@@ -358,6 +368,8 @@ class Mission:
                 "the final waypoint",
             )
             s = self.drone.status.state
+            if s.flags & StateFlag.CRASHED:
+                raise MissionError("the drone crashed (its supervisor stopped the motors)")
             if not (s.flags & StateFlag.PLAN_DONE):
                 raise MissionError(f"the drone left ready (state {State(s.state).name.lower()})")
             result.duration_s = time.monotonic() - started

@@ -9,7 +9,7 @@ import contextlib
 import pytest
 
 from ocu.crtp_udp import Impairment
-from ocu.firmware import State, StateMachine
+from ocu.firmware import Check, State, StateMachine
 from ocu.mission import DroneLink, Mission, MissionError, MissionTimeouts
 from ocu.onboard import LagAirframe, OnboardApp, serve_link
 from ocu.protocol import Detection
@@ -129,3 +129,26 @@ async def test_a_dead_link_is_a_mission_error():
         link.inject_fault("radio unplugged")
         with pytest.raises(MissionError, match="link"):
             await drone.wait_for(lambda s: s.state == State.HOVERING, 2.0, "hovering")
+
+
+async def test_a_takeoff_the_drone_gives_up_ends_the_mission_at_once():
+    # The estimator never settles (pre-flight): the drone reports
+    # PREFLIGHT_FAILED after its 3 s, and the OCU says so instead of waiting
+    # for its own 5 s takeoff timeout.
+    async with drone_and_ocu() as (app, link, _):
+        app.sm.set_checks(Check.POSITIONING | Check.SUPERVISOR)
+        t0 = asyncio.get_running_loop().time()
+        result = await Mission(link, [(0.4, 0.0)], timeouts=FAST).run()
+        waited = asyncio.get_running_loop().time() - t0
+    assert not result.completed
+    assert "takeoff failed: preflight_failed" in (result.aborted or "")
+    assert waited < FAST.takeoff
+    assert app.sm.state == State.GROUND and not app.sm.climbing
+
+
+async def test_a_takeoff_refused_by_the_preflight_checks_is_reported():
+    async with drone_and_ocu() as (app, link, _):
+        app.sm.set_checks(Check.ESTIMATOR | Check.SUPERVISOR)  # no position source
+        result = await Mission(link, [(0.4, 0.0)], timeouts=FAST).run()
+    assert not result.completed
+    assert "refused takeoff: refused_preflight" in (result.aborted or "")
