@@ -12,6 +12,7 @@ from hypothesis import strategies as st
 
 from ocu._firmware import ffi, lib
 from ocu.firmware import (
+    Check,
     CommandResult,
     Event,
     Pose,
@@ -22,7 +23,6 @@ from ocu.firmware import (
     StateFlag,
     StateMachine,
 )
-from ocu.firmware import Check
 from ocu.protocol import Command, CommandKind, Detection, ObstacleClass, waypoint_chunks
 from ocu.protocol import State as StateMsg
 
