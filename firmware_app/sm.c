@@ -510,14 +510,27 @@ int sm_downlink(sm_t *sm, uint32_t now_ms, const sm_pose_t *pose,
     sm_state_message(sm, now_ms, &st);
     add_packet(dl, nav_encode_state(&st, dl->data[dl->count], NAV_MTU));
   }
-  const nav_pose_t p = {now_ms, pose->x, pose->y, pose->z, pose->yaw_deg};
-  add_packet(dl, nav_encode_pose(&p, dl->data[dl->count], NAV_MTU));
-  if (out->setpoint == SM_SETPOINT_VELOCITY ||
-      elapsed_ms(now_ms, sm->last_plan_ms) >= SM_PLAN_IDLE_PERIOD_MS) {
+  /* A period is due when the time since the last send reaches it, less
+   * half a tick: ticks that run a millisecond early keep the rate. */
+  if (!sm->downlink_started ||
+      elapsed_ms(now_ms, sm->last_pose_ms) + 5u >= SM_POSE_PERIOD_MS) {
+    const nav_pose_t p = {now_ms, pose->x, pose->y, pose->z, pose->yaw_deg};
+    int n = nav_encode_pose(&p, dl->data[dl->count], NAV_MTU);
+    add_packet(dl, n);
+    if (n > 0) {
+      sm->last_pose_ms = now_ms;
+    }
+  }
+  const uint32_t plan_period = out->setpoint == SM_SETPOINT_VELOCITY
+                                   ? SM_PLAN_PERIOD_MS
+                                   : SM_PLAN_IDLE_PERIOD_MS;
+  if (!sm->downlink_started ||
+      elapsed_ms(now_ms, sm->last_plan_ms) + 5u >= plan_period) {
     nav_plan_t plan;
     sm_plan_message(sm, now_ms, out, &plan);
     add_packet(dl, nav_encode_plan(&plan, dl->data[dl->count], NAV_MTU));
     sm->last_plan_ms = now_ms;
   }
+  sm->downlink_started = true;
   return dl->count;
 }

@@ -136,8 +136,13 @@ typedef struct {
 
 /* Up to three packets a tick (see sm_downlink). */
 #define SM_MAX_DOWNLINK 3
-/* PLAN telemetry period while the planner does not drive, ms. */
-#define SM_PLAN_IDLE_PERIOD_MS 100
+/* Downlink periods, ms: what the OCU uses (a pose for its logs and plots,
+ * the planner's output for its logs) at a fraction of the 10 ms tick, so
+ * that the app's ~80 packets/s leave room in the CRTP queue for the log and
+ * param traffic of cfclient. */
+#define SM_POSE_PERIOD_MS 20
+#define SM_PLAN_PERIOD_MS 40       /* while the planner drives */
+#define SM_PLAN_IDLE_PERIOD_MS 100 /* otherwise */
 
 typedef struct {
   int count;
@@ -169,10 +174,12 @@ typedef struct {
   uint32_t last_detection_ms;  /* any valid DETECTION */
   uint32_t last_state_ms;      /* the last STATE heartbeat */
   uint32_t last_plan_ms;       /* the last PLAN telemetry */
+  uint32_t last_pose_ms;       /* the last POSE telemetry */
   uint32_t phase_start_ms;     /* start of the pre-flight, climb or landing */
   uint32_t ground_since_ms;    /* when the last flight ended */
   uint32_t last_frame_seq;     /* the last frame observed */
   bool clock_started;          /* the times above are valid */
+  bool downlink_started;       /* last_pose_ms and last_plan_ms are valid */
   float target_height;         /* height of this flight, m */
   float ramp_z;                /* start height of the current ramp, m */
   sm_pose_t hold;              /* where HOLD, CLIMB and LAND keep x, y, yaw */
@@ -218,8 +225,9 @@ void sm_plan_message(const sm_t *sm, uint32_t now_ms, const sm_output_t *out,
                      nav_plan_t *msg);
 
 /* The downlink packets of one tick, in send order: STATE when
- * out->send_state, POSE always (but for a non-finite estimate), PLAN every
- * tick while the planner drives, else every SM_PLAN_IDLE_PERIOD_MS. The
+ * out->send_state, POSE every SM_POSE_PERIOD_MS (but for a non-finite
+ * estimate), PLAN every SM_PLAN_PERIOD_MS while the planner drives, else
+ * every SM_PLAN_IDLE_PERIOD_MS. The
  * firmware and the simulator both send exactly these. Returns the count. */
 int sm_downlink(sm_t *sm, uint32_t now_ms, const sm_pose_t *pose,
                 const sm_output_t *out, sm_downlink_t *dl);

@@ -624,3 +624,18 @@ def test_emergency_asks_the_firmware_to_lock_the_motors_until_takeoff():
     assert all(d.tick().emergency for _ in range(100))  # latched
     assert d.command(CommandKind.TAKEOFF) == 0
     assert not d.tick().emergency
+
+
+def test_downlink_stays_within_what_the_ocu_needs():
+    # ~80 packets/s while the planner drives (it was ~200: POSE and PLAN on
+    # every 10 ms tick), so cfclient's log and param traffic still fit.
+    d = ready_drone()
+    kinds: list[int] = []
+    for _ in range(100):  # 1 s
+        d.tick(perceive=True)
+        kinds += [p[0] for p in d.sm.downlink(d.now)]
+    poses = kinds.count(lib.NAV_MSG_POSE)
+    plans = kinds.count(lib.NAV_MSG_PLAN)
+    assert 1000 // lib.SM_POSE_PERIOD_MS - 2 <= poses <= 1000 // lib.SM_POSE_PERIOD_MS + 1
+    assert 1000 // lib.SM_PLAN_PERIOD_MS - 2 <= plans <= 1000 // lib.SM_PLAN_PERIOD_MS + 1
+    assert len(kinds) <= 90
