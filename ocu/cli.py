@@ -12,11 +12,12 @@ from ocu import __version__
 #: Where the shipped detector lives (issue: the learned model is the default).
 DEFAULT_MODEL = Path(__file__).resolve().parent / "models" / "detector.onnx"
 #: The planner's box inflation in `nanonav demo`, px. The paper's 20 px leaves
-#: the head-on flight at the mercy of a pixel of box jitter around the image
-#: centre (the drone cannot settle on a side and clips the corner); with 60 px
-#: the learned detector flies the demo's slalom in every seed tried (40 of 40
-#: in lockstep, RAW and JPEG; docs/experiments.md).
-DEMO_MARGIN_PX = 60.0
+#: the flight at the mercy of a pixel of box jitter around the image centre.
+#: Since the contract's revision 2 (risk from the inflated width) a wide margin
+#: also raises the risk of every box in view: at 60 px the slalom no longer
+#: settles; at 40 px the learned detector flies it in 4 of 5 seeds RAW (seed 3
+#: ends in the wall) and 5 of 5 JPEG, in lockstep (docs/experiments.md).
+DEMO_MARGIN_PX = 40.0
 #: The demo's flight: A -> (3, 0) -> (6, 0) past a short box and a column set
 #: 0.15 m off the line. The paper's head-on flight (`--scenario paper`) is a coin
 #: toss for its planner with any detector that jitters (docs/experiments.md).
