@@ -13,11 +13,16 @@ loop. Unmodified OCU code reaches it exactly as it reaches the hardware:
   with its yaw rate) at the link's capture times, delivered after the link's
   delay.
 
-The airframe under the C is a `SimDrone`: the C sees the drifting estimate,
-collisions and outcomes use the truth. Every tick (``serve_udp``'s ``on_tick``)
-runs a fixed list of checks built at construction: the pose snapshot the
-camera renders from, contacts with obstacles and the room, clearance, and the
-state machine's events. `outcome()` sums a run up.
+The drone side is a `DroneBackend`, one interface for the two depths of
+simulation: `KinematicBackend` (the default) runs the drone's C through
+`OnboardApp` on a `SimDrone`, in this event loop; `ocu.sim.fil.FilBackend`
+runs the real Crazyflie firmware (`cf2`, the app linked in) on a rigid body.
+The deck, the renderer, the checks and `outcome()` see only the interface:
+the drone's truth (`drone`) and what its state machine reports (`onboard`).
+The C sees the drifting estimate, collisions and outcomes use the truth.
+Every control tick (the backend's ``on_tick``) runs a fixed list of checks
+built at construction: the pose snapshot the camera renders from, contacts with
+obstacles and the room, clearance, and the state machine's events. `outcome()` sums a run up.
 """
 
 from __future__ import annotations
@@ -195,6 +200,92 @@ def _camera_pose_type() -> Callable[..., Any]:
 TickCheck = Callable[[float], None]
 
 
+class OnboardLike(Protocol):
+    """The drone's state machine as the runtime follows it: `StateMachine`
+    itself (kinematic), or its STATE packets (firmware in the loop)."""
+
+    @property
+    def state(self) -> State: ...
+
+    @property
+    def planner_done(self) -> bool: ...
+
+    @property
+    def event_count(self) -> int: ...
+
+    @property
+    def last_event(self) -> Event: ...
+
+
+class DroneLike(Protocol):
+    """The drone's truth and its contacts: `SimDrone`, or the FIL rigid body."""
+
+    crashed: bool
+    crash_reason: str | None
+    distance_flown: float
+    history: list[Any]  # HistorySample
+
+    def truth(self) -> TruthPose: ...
+
+    @property
+    def yaw_rate(self) -> float: ...
+
+    @property
+    def airborne(self) -> bool: ...
+
+    def estimate_error(self) -> float: ...
+
+    def clearance(self, footprints: Any) -> float: ...
+
+    def check(self, footprints: Sequence[Any], room: Any = None) -> Any: ...
+
+
+class DroneBackend(Protocol):
+    """One simulated drone behind its radio port (see the module docstring)."""
+
+    drone: DroneLike
+    onboard: OnboardLike
+
+    @property
+    def radio_uri(self) -> str: ...
+
+    async def start(self, on_tick: Callable[[], None]) -> asyncio.Task[None]:
+        """Binds the radio and starts the drone; returns the task that runs it
+        (its failure is the run's), which calls on_tick every control tick."""
+        ...
+
+    async def stop(self) -> None: ...
+
+
+class KinematicBackend:
+    """The drone's C (`StateMachine` in `OnboardApp`) on a `SimDrone`, served
+    every 10 ms behind a `CrtpUdpPeer`."""
+
+    def __init__(self, config: SimConfig) -> None:
+        self.config = config
+        self.drone = SimDrone(
+            config.drone, config.scenario.start, seed=config.seed * 3 + _DRONE_SEED
+        )
+        self.sm = StateMachine(config.sm_config(), config.planner_config())
+        self.onboard = self.sm
+        self.app = OnboardApp(self.sm, self.drone)
+        self.peer = CrtpUdpPeer(uplink=config.uplink, downlink=config.downlink)
+
+    @property
+    def radio_uri(self) -> str:
+        return self.peer.uri
+
+    async def start(self, on_tick: Callable[[], None]) -> asyncio.Task[None]:
+        await self.peer.start(self.config.radio_host, self.config.radio_port)
+        return asyncio.get_running_loop().create_task(
+            serve_udp(self.app, self.peer, on_tick=lambda now_ms, app: on_tick())
+        )
+
+    async def stop(self) -> None:
+        self.peer.close()
+        await self.peer.wait_closed()
+
+
 class SimRuntime:
     """The simulated drone and deck, in real time (see the module docstring)."""
 
@@ -202,12 +293,13 @@ class SimRuntime:
         self,
         config: SimConfig,
         camera_factory: Callable[[SimConfig], CameraLike] | None = None,
+        backend: DroneBackend | None = None,
     ) -> None:
         self.config = config
         scenario = config.scenario
-        self.drone = SimDrone(config.drone, scenario.start, seed=config.seed * 3 + _DRONE_SEED)
-        self.sm = StateMachine(config.sm_config(), config.planner_config())
-        self.app = OnboardApp(self.sm, self.drone)
+        self.backend: DroneBackend = backend or KinematicBackend(config)
+        self.drone = self.backend.drone
+        self.sm = self.backend.onboard
         self.camera = (camera_factory or default_camera)(config)
         self._camera_pose = _camera_pose_type()
         self.obstacles = list(scenario.footprints())  # what clearance is measured to
@@ -217,7 +309,6 @@ class SimRuntime:
         self.solids = self.obstacles + (list(distractors()) if distractors else [])
         self.room = scenario.room
         self.goal = tuple(scenario.waypoints[-1])
-        self.peer = CrtpUdpPeer(uplink=config.uplink, downlink=config.downlink)
         self.deck = SimDeck(
             self._render,
             config.link_timing(),
@@ -263,7 +354,7 @@ class SimRuntime:
     @property
     def radio_uri(self) -> str:
         """cflib's URI of the drone (after start())."""
-        return self.peer.uri
+        return self.backend.radio_uri
 
     @property
     def deck_address(self) -> tuple[str, int]:
@@ -280,15 +371,12 @@ class SimRuntime:
         if self._t0 is not None:
             raise RuntimeError("SimRuntime.start() may be called once")
         self._t0 = time.monotonic()
-        await self.peer.start(self.config.radio_host, self.config.radio_port)
+        self._task = await self.backend.start(self._on_tick)
         try:
             await self.deck.start()
         except BaseException:
-            self.peer.close()
+            await self.stop()
             raise
-        self._task = asyncio.get_running_loop().create_task(
-            serve_udp(self.app, self.peer, on_tick=self._on_tick)
-        )
         log.info("simulated drone at %s, deck at %s:%d", self.radio_uri, *self.deck_address)
 
     async def stop(self) -> None:
@@ -297,8 +385,7 @@ class SimRuntime:
             self._task.cancel()
             with contextlib.suppress(asyncio.CancelledError):
                 await self._task
-        self.peer.close()
-        await self.peer.wait_closed()
+        await self.backend.stop()
         await self.deck.close()
 
     async def run(self, until: Callable[[SimRuntime], bool] | None = None) -> SimOutcome:
@@ -347,7 +434,7 @@ class SimRuntime:
 
     # -- per-tick checks
 
-    def _on_tick(self, now_ms: int, app: OnboardApp) -> None:
+    def _on_tick(self) -> None:
         t = self.now()
         self.ticks += 1
         for check in self._checks:
@@ -415,6 +502,10 @@ __all__ = [
     "DEFAULT_RADIO_PORT",
     "CameraLike",
     "Collision",
+    "DroneBackend",
+    "DroneLike",
+    "KinematicBackend",
+    "OnboardLike",
     "ScenarioLike",
     "SimConfig",
     "SimOutcome",
