@@ -31,6 +31,11 @@ loop drains both sockets completely at every wake-up (it wakes at least once a
 millisecond, and at once when a datagram arrives), so cf2's and cflib's
 sockets are read by their own threads and ours never fill; a send the kernel
 refuses (EAGAIN) is queued in user space and retried in order, never dropped.
+The stock cf2 itself still loses packets under load: its socket task hands
+each datagram to a 5-slot FreeRTOS queue without waiting (``socketlink.c``),
+and 1-8 % of cflib's requests were lost there on a loaded 2-core machine while
+the relay had delivered all of them. cflib can resend what has an expected
+answer: ``enable_cflib_udp_resend()`` makes its UDP links do so.
 What cannot be delivered is counted: datagrams for cflib before cflib has
 spoken (the real radio drops those too), for cf2 before its handshake, and
 malformed ones. ``socket_drops()`` reads the kernel's own per-socket drop
@@ -94,14 +99,20 @@ class LoopTiming:
     imu_period_s: float = IMU_PERIOD_S
     pose_every: int = 5  # IMU steps per external pose (200 Hz)
     baro_every: int = 20  # IMU steps per baro packet (50 Hz)
-    spin_s: float = 0.0002  # wake this long before a deadline, then spin to it
+    spin_s: float = 0.0001  # wake this long before a deadline, then spin to it
     catch_up_spacing_s: float = 0.0004  # least gap between two late IMU packets
     max_lag_s: float = 0.05  # further behind than this, steps go without a packet
-    realtime: bool = False  # ask for SCHED_FIFO (needs CAP_SYS_NICE; ignored if refused)
+    publish_every: int = 4  # IMU steps per truth update in shared memory (250 Hz)
+    # Ask for SCHED_FIFO (needs CAP_SYS_NICE; ignored where refused). The loop
+    # sleeps most of each millisecond, so it takes little from the other
+    # processes, and the kernel's RT throttling bounds it even if it did not.
+    realtime: bool = True
 
     def __post_init__(self) -> None:
-        if not self.imu_period_s > 0 or self.pose_every < 1 or self.baro_every < 1:
+        if not self.imu_period_s > 0 or min(self.pose_every, self.baro_every) < 1:
             raise ValueError("imu_period_s must be > 0, pose_every and baro_every >= 1")
+        if self.publish_every < 1:
+            raise ValueError("publish_every must be >= 1")
         if self.spin_s < 0 or self.catch_up_spacing_s < 0 or self.max_lag_s <= 0:
             raise ValueError("spin_s and catch_up_spacing_s must be >= 0, max_lag_s > 0")
 
@@ -502,6 +513,7 @@ class _Loop:
         stats, idx = self.stats, _STATS_INDEX
         period = t.imu_period_s
         max_lag_steps = max(1, int(t.max_lag_s / period))
+        publish_every = t.publish_every
         late_bins = LATE_BINS_S
         hist0 = len(_SCALAR_STATS)
         fds = [self.sim, self.radio]
@@ -550,11 +562,16 @@ class _Loop:
                         stats[idx["worst_gap_s"]] = gap
                 last_sent = now
                 stats[hist0 + bisect.bisect_right(late_bins, late)] += 1
-            self._drain_firmware()
-            self._drain_client()
-            self.to_cf2.flush()
-            self.to_client.flush()
-            self._publish()
+            # One zero-timeout select instead of a failing recv on each socket.
+            readable, _, _ = select.select(fds, [], [], 0)
+            if readable:
+                self._drain_firmware()
+                self._drain_client()
+            if self.to_cf2.pending or self.to_client.pending:
+                self.to_cf2.flush()
+                self.to_client.flush()
+            if self.steps % publish_every == 0:
+                self._publish()
             if self.steps % 10 == 0:
                 self._poll_commands()
                 wall = clock()
@@ -621,6 +638,28 @@ def socket_drops(ports: list[int]) -> dict[int, int]:
     except (OSError, ValueError, IndexError, StopIteration):
         pass
     return drops
+
+
+def enable_cflib_udp_resend() -> None:
+    """Make cflib resend udp:// requests that got no answer in 0.2 s.
+
+    cflib's UDP driver says ``needs_resending = False`` (loopback loses nothing),
+    but a SITL cf2 drops packets inside itself (see the module docstring). This
+    puts a subclass that says True in place of the UdpDriver in cflib's driver
+    list; call it after ``cflib.crtp.init_drivers()``. Idempotent.
+    """
+    import cflib.crtp
+    from cflib.crtp.udpdriver import UdpDriver
+
+    class ResendingUdpDriver(UdpDriver):  # type: ignore[misc]
+        def __init__(self) -> None:
+            super().__init__()
+            self.needs_resending = True
+
+    classes = cflib.crtp.CLASSES
+    for i, cls in enumerate(classes):
+        if cls is UdpDriver:
+            classes[i] = ResendingUdpDriver
 
 
 class FilBridge:
@@ -869,5 +908,6 @@ __all__ = [
     "FilBridge",
     "LoopTiming",
     "TruthSnapshot",
+    "enable_cflib_udp_resend",
     "socket_drops",
 ]
