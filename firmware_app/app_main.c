@@ -71,7 +71,7 @@
 #define NANONAV_V_MAX_MAX 2.0f  /* m/s, far above the paper's 1 m/s */
 
 /* An external pose older than this is no position source, ms. */
-#define EXT_POSE_FRESH_MS 500u
+#define EXT_POSE_FRESH_MS 1000u
 /* Estimator settled: each velocity variance spreads less than this... */
 #define ESTIMATOR_SETTLED_SPREAD 0.001f
 /* ...over this many ticks (0.5 s). */
@@ -416,7 +416,14 @@ void appMain(void) {
     if (paramsChanged) {
       applyParams();
     }
-    sm_set_checks(&sm, readChecks(now));
+    const uint8_t checks = readChecks(now);
+    if (checks != sm.checks) {
+      /* On the console (cfclient, cf2's stdout): why a takeoff is refused. */
+      DEBUG_PRINT("nanonav: checks positioning %d, estimator settled %d, supervisor %d\n",
+                  (checks & SM_CHECK_POSITIONING) != 0, (checks & SM_CHECK_ESTIMATOR) != 0,
+                  (checks & SM_CHECK_SUPERVISOR) != 0);
+    }
+    sm_set_checks(&sm, checks);
     sm_pose_t pose;
     readPose(&pose);
     sm_output_t out;

@@ -39,6 +39,12 @@ static void emit(sm_t *sm, sm_event_t event) {
   sm->state_dirty = true;
 }
 
+/* What TAKEOFF needs of the firmware's checks (the estimator settles after). */
+static bool can_take_off(const sm_t *sm) {
+  const uint8_t needed = SM_CHECK_POSITIONING | SM_CHECK_SUPERVISOR;
+  return (sm->checks & needed) == needed;
+}
+
 void sm_config_default(sm_config_t *cfg) {
   cfg->takeoff_height = 0.3f;
   cfg->climb_rate = 0.4f;
@@ -87,7 +93,11 @@ void sm_init(sm_t *sm, const sm_config_t *cfg, const planner_config_t *pcfg) {
 }
 
 void sm_set_checks(sm_t *sm, uint8_t checks) {
+  const bool could = can_take_off(sm);
   sm->checks = (uint8_t)(checks & SM_CHECKS_ALL);
+  if (can_take_off(sm) != could) {
+    sm->state_dirty = true; /* STATE's CAN_TAKE_OFF changed */
+  }
 }
 
 /* ---- transitions started by the OCU or by a failsafe ---- */
@@ -144,8 +154,7 @@ static sm_result_t apply_command(sm_t *sm, uint32_t now_ms,
     if (!(height >= SM_MIN_HEIGHT && height <= SM_MAX_HEIGHT)) {
       return SM_RESULT_REFUSED_ARG;
     }
-    const uint8_t needed = SM_CHECK_POSITIONING | SM_CHECK_SUPERVISOR;
-    if ((sm->checks & needed) != needed) {
+    if (!can_take_off(sm)) {
       return SM_RESULT_REFUSED_PREFLIGHT;
     }
     sm->target_height = height;
@@ -476,7 +485,8 @@ void sm_state_message(const sm_t *sm, uint32_t now_ms, nav_state_t *msg) {
                          (sm->planner.done ? SM_FLAG_PLAN_DONE : 0) |
                          (sm->emergency ? SM_FLAG_EMERGENCY : 0) |
                          (sm->preflight ? SM_FLAG_PREFLIGHT : 0) |
-                         (sm->crashed ? SM_FLAG_CRASHED : 0));
+                         (sm->crashed ? SM_FLAG_CRASHED : 0) |
+                         (can_take_off(sm) ? SM_FLAG_CAN_TAKE_OFF : 0));
   msg->rx_errors = sm->rx_errors;
   msg->time_ms = now_ms;
 }

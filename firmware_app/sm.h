@@ -95,6 +95,7 @@ typedef enum {
 #define SM_FLAG_EMERGENCY 8       /* emergency stop latched until takeoff */
 #define SM_FLAG_PREFLIGHT 16      /* takeoff accepted, the estimator settling */
 #define SM_FLAG_CRASHED 32        /* the last flight ended in a supervisor fault */
+#define SM_FLAG_CAN_TAKE_OFF 64   /* a position source, a healthy supervisor */
 
 /* sm_set_checks bits: what the firmware around the app reports each tick. */
 #define SM_CHECK_POSITIONING 1 /* a position source: Flow deck, external pose */

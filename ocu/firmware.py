@@ -90,6 +90,7 @@ class StateFlag(enum.IntFlag):
     EMERGENCY = lib.SM_FLAG_EMERGENCY
     PREFLIGHT = lib.SM_FLAG_PREFLIGHT
     CRASHED = lib.SM_FLAG_CRASHED
+    CAN_TAKE_OFF = lib.SM_FLAG_CAN_TAKE_OFF
 
 
 class Check(enum.IntFlag):

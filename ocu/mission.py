@@ -61,6 +61,7 @@ class MissionTimeouts:
 
     confirm: float = 2.0  # a command to be confirmed by STATE
     plan: float = 3.0  # the plan upload
+    ready: float = 10.0  # the drone's pre-flight checks pass (CAN_TAKE_OFF)
     takeoff: float = 10.0  # takeoff to hovering
     flight: float = 120.0  # start to the final waypoint
     landing: float = 15.0  # stop to ground
@@ -304,6 +305,24 @@ class Mission:
                 f"(state {State(s.state).name.lower()})"
             )
 
+    async def _wait_can_take_off(self) -> None:
+        """A drone just booted (or without a position source, or with a locked
+        supervisor) would refuse the takeoff: wait for it, then say why not."""
+        try:
+            await self.drone.wait_for(
+                lambda s: bool(s.flags & StateFlag.CAN_TAKE_OFF),
+                self.timeouts.ready,
+                "the drone's pre-flight checks",
+            )
+        except MissionError as exc:
+            if "timed out" not in str(exc):
+                raise
+            raise MissionError(
+                f"the drone cannot take off after {self.timeouts.ready:.0f} s: no position "
+                "source (Flow deck or external pose), or its supervisor is locked, tumbled "
+                "or crashed (the drone's console says which)"
+            ) from None
+
     async def _keep_alive(self) -> None:
         while True:
             await asyncio.sleep(KEEPALIVE_PERIOD_S)
@@ -349,6 +368,7 @@ class Mission:
                     f"the drone is not on the ground (state {State(s.state).name.lower()})"
                 )
             await self._upload_plan()
+            await self._wait_can_take_off()
             await self._command(CommandKind.TAKEOFF, self.height)
             s = await self.drone.wait_for(
                 lambda s: s.state == State.HOVERING or _takeoff_failed(s),

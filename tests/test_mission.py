@@ -4,6 +4,7 @@
 from __future__ import annotations
 
 import asyncio
+import dataclasses
 import contextlib
 
 import pytest
@@ -146,9 +147,28 @@ async def test_a_takeoff_the_drone_gives_up_ends_the_mission_at_once():
     assert app.sm.state == State.GROUND and not app.sm.climbing
 
 
-async def test_a_takeoff_refused_by_the_preflight_checks_is_reported():
+async def test_a_drone_that_cannot_take_off_is_reported_without_a_takeoff():
+    # No position source: STATE never shows CAN_TAKE_OFF. The OCU waits its
+    # `ready` time, sends no TAKEOFF and says why.
     async with drone_and_ocu() as (app, link, _):
-        app.sm.set_checks(Check.ESTIMATOR | Check.SUPERVISOR)  # no position source
-        result = await Mission(link, [(0.4, 0.0)], timeouts=FAST).run()
+        app.sm.set_checks(Check.ESTIMATOR | Check.SUPERVISOR)
+        timeouts = dataclasses.replace(FAST, ready=0.5)
+        result = await Mission(link, [(0.4, 0.0)], timeouts=timeouts).run()
+        seq, _ = app.sm.last_command
     assert not result.completed
-    assert "refused takeoff: refused_preflight" in (result.aborted or "")
+    assert "cannot take off" in (result.aborted or "")
+    assert "position source" in (result.aborted or "")
+    assert seq == 0  # no command was ever sent
+    assert not app.sm.climbing and app.sm.state == State.GROUND
+
+
+async def test_the_ocu_waits_for_a_drone_that_just_booted():
+    # The firmware's supervisor is not ready for a second after boot: the
+    # takeoff waits for CAN_TAKE_OFF instead of being refused.
+    async with drone_and_ocu() as (app, link, _):
+        app.sm.set_checks(Check.ESTIMATOR)
+        asyncio.get_running_loop().call_later(0.5, app.sm.set_checks, Check.ALL)
+        perception = asyncio.get_running_loop().create_task(perceive_nothing(link))
+        result = await Mission(link, [(0.3, 0.0)], timeouts=FAST).run()
+        perception.cancel()
+    assert result.completed, result.aborted

@@ -639,3 +639,14 @@ def test_downlink_stays_within_what_the_ocu_needs():
     assert 1000 // lib.SM_POSE_PERIOD_MS - 2 <= poses <= 1000 // lib.SM_POSE_PERIOD_MS + 1
     assert 1000 // lib.SM_PLAN_PERIOD_MS - 2 <= plans <= 1000 // lib.SM_PLAN_PERIOD_MS + 1
     assert len(kinds) <= 90
+
+
+def test_state_says_whether_a_takeoff_would_pass_the_checks():
+    d = Drone()
+    d.sm.set_checks(Check.ESTIMATOR | Check.SUPERVISOR)
+    out = d.tick()
+    assert out.send_state  # the change goes out at once, not at the heartbeat
+    assert StateFlag.CAN_TAKE_OFF not in StateFlag(d.state_msg().flags)
+    d.sm.set_checks(Check.POSITIONING | Check.SUPERVISOR)  # settling comes later
+    assert d.tick().send_state
+    assert StateFlag.CAN_TAKE_OFF in StateFlag(d.state_msg().flags)

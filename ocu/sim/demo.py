@@ -63,9 +63,12 @@ async def run_demo(
     runs_root: Path = Path("runs"),
     name: str = "demo",
     timeouts: MissionTimeouts | None = None,
+    firmware: Path | None = None,
 ) -> DemoResult:
     """Flies the scenario with the simulator and the OCU in this process.
-    ``margin_px``: the planner's box inflation (None: the paper's 20 px)."""
+    ``margin_px``: the planner's box inflation (None: the paper's 20 px).
+    ``firmware``: a ``cf2`` (ocu.sim.fil.build) to fly the real firmware in the
+    loop instead of the kinematic drone; its console goes to the run folder."""
     planner = {"k_vel": k_vel}
     if margin_px is not None:
         planner["margin_px"] = margin_px
@@ -77,48 +80,70 @@ async def run_demo(
         seed=seed,
         planner=planner,
     )
-    runtime = SimRuntime(config)
-    await runtime.start()
-    try:
-        chosen = detector or oracle_for(runtime, seed=seed)
+    with RunLog.create(runs_root, name) as runlog:
+        backend = None
+        if firmware is not None:
+            from ocu.sim.fil.runtime import FilBackend
 
-        def capture_time(frame: Frame) -> float | None:
-            truth = runtime.deck.truth_for(frame.to_gray())
-            t0 = runtime.t0
-            return None if truth is None or t0 is None else t0 + truth.capture_s
-
-        host, port = runtime.deck_address
-        with RunLog.create(runs_root, name) as runlog:
-            folder = runlog.folder
-            flight = asyncio.ensure_future(
-                fly(
-                    [DroneSpec(host, port, runtime.radio_uri)],
-                    chosen,
-                    list(scenario.waypoints),
-                    runlog=runlog,
-                    timeouts=timeouts,
-                    capture_time=capture_time,
-                )
-            )
-            while not flight.done():
-                await asyncio.wait({flight}, timeout=0.1)
-                if runtime.outcome().crashed and not flight.done():
-                    # A real OCU would not know; the simulator does, and a
-                    # demo need not wait for the mission's flight timeout.
-                    runlog.event(EventKind.ERROR, "the simulated drone crashed", 0)
-                    flight.cancel()
-                    with contextlib.suppress(asyncio.CancelledError):
-                        await flight
-            report = flight.result() if not flight.cancelled() else FlightReport(folder=folder)
-            loop = asyncio.get_running_loop()
-            deadline = loop.time() + LANDING_GRACE_S
-            while not runtime.finished and loop.time() < deadline:
-                await asyncio.sleep(0.05)
+            backend = FilBackend(config, firmware, runlog.folder)
+        runtime = SimRuntime(config, backend=backend)
+        try:
+            await runtime.start()
+            report, chosen = await _fly_demo(runtime, runlog, scenario, detector, seed, timeouts)
+        except BaseException:
+            await runtime.stop()
+            raise
+    try:  # after the run log is closed: its files are complete
         outcome = runtime.outcome()
-        write_artifacts(folder, scenario, runtime, outcome, report, chosen.name)
-        return DemoResult(folder, outcome, report, chosen.name)
+        write_artifacts(runlog.folder, scenario, runtime, outcome, report, chosen)
+        return DemoResult(runlog.folder, outcome, report, chosen)
     finally:
         await runtime.stop()
+
+
+async def _fly_demo(
+    runtime: SimRuntime,
+    runlog: RunLog,
+    scenario: Scenario,
+    detector: Detector | None,
+    seed: int,
+    timeouts: MissionTimeouts | None,
+) -> tuple[FlightReport, str]:
+    """The OCU's flight against the running simulator; (report, detector name)."""
+    chosen = detector or oracle_for(runtime, seed=seed)
+
+    def capture_time(frame: Frame) -> float | None:
+        truth = runtime.deck.truth_for(frame.to_gray())
+        t0 = runtime.t0
+        return None if truth is None or t0 is None else t0 + truth.capture_s
+
+    host, port = runtime.deck_address
+    folder = runlog.folder
+    flight = asyncio.ensure_future(
+        fly(
+            [DroneSpec(host, port, runtime.radio_uri)],
+            chosen,
+            list(scenario.waypoints),
+            runlog=runlog,
+            timeouts=timeouts,
+            capture_time=capture_time,
+        )
+    )
+    while not flight.done():
+        await asyncio.wait({flight}, timeout=0.1)
+        if runtime.outcome().crashed and not flight.done():
+            # A real OCU would not know; the simulator does, and a
+            # demo need not wait for the mission's flight timeout.
+            runlog.event(EventKind.ERROR, "the simulated drone crashed", 0)
+            flight.cancel()
+            with contextlib.suppress(asyncio.CancelledError):
+                await flight
+    report = flight.result() if not flight.cancelled() else FlightReport(folder=folder)
+    loop = asyncio.get_running_loop()
+    deadline = loop.time() + LANDING_GRACE_S
+    while not runtime.finished and loop.time() < deadline:
+        await asyncio.sleep(0.05)
+    return report, chosen.name
 
 
 def write_artifacts(

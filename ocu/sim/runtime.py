@@ -446,7 +446,7 @@ class SimRuntime:
     def _contacts(self, t: float) -> None:
         hit = self.drone.check(self.solids, self.room)
         if hit is not None and self.collision is None:
-            s = self.drone.state
+            s = self.drone.truth()
             self.collision = Collision(t, getattr(hit, "obstacle_id", None), s.x, s.y)
             log.warning("collision at %.2f s with %s", t, self.collision.what)
 
