@@ -137,5 +137,5 @@ async def test_stock_firmware_hovers_through_the_relay(tmp_path: Path) -> None:
     assert max(abs(z - HOVER_Z) for z in held) <= Z_TOLERANCE, (min(held), max(held))
     assert heights["land"][-1][1] < 0.05, heights["land"][-1]
     assert stats.to_radio > 0 and stats.to_firmware > 0
-    assert stats.deferred_sends == 0 or stats.malformed == 0
+    assert stats.malformed == 0
     assert all(v == 0 for v in drops.values()), drops

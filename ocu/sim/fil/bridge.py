@@ -22,7 +22,8 @@ spaced at least ``catch_up_spacing_s`` apart (the firmware's socket task queues
 only 5 packets per tick, so a burst would be lost inside cf2), until simulated
 time is back on the wall clock; past ``max_lag_s`` behind, steps are integrated
 without a packet (counted as skipped) so simulated time never lags for long.
-The process lowers its timer slack and can ask for SCHED_FIFO where allowed.
+The process lowers its timer slack and asks for SCHED_FIFO where allowed
+(LoopTiming.realtime; bench_fil.py shows why).
 
 Lossless relay. cflib's UDP driver never resends (``needs_resending = False``):
 one lost datagram stalls the link. On loopback UDP loses a datagram only when
