@@ -33,3 +33,16 @@ lint: $(STAMP)
 clean:
 	rm -rf build $(VENV) ocu/_firmware*.so *.egg-info
 	$(MAKE) -C firmware_app clean
+
+# Firmware in the loop (ocu/sim/fil/build.py): the firmware snapshots come from
+# $NANONAV_THIRDPARTY or ../shared/thirdparty.
+#   make fil             the native (SITL) firmware with the app linked in; prints cf2's path
+#   make firmware-stock  the app against the stock firmware: firmware_app/build/cf2.bin,
+#                        with the app's flash and RAM (fails on any warning)
+.PHONY: fil firmware-stock
+
+fil: | $(STAMP)
+	$(PY) -m ocu.sim.fil.build $(if $(NANONAV_SETPOINT_PRIORITY),--priority $(NANONAV_SETPOINT_PRIORITY))
+
+firmware-stock: | $(STAMP)
+	$(PY) -m ocu.sim.fil.build --stock-only --in-place
