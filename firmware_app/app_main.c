@@ -21,7 +21,7 @@
  * operator stops the app through the OCU (STOP, EMERGENCY), and the app gives
  * the commander back (commanderRelaxPriority) release_ms after every flight.
  *
- * Emergency: the supervisor's own emergency stop (param supervisor.stop), so
+ * Emergency: the supervisor's own emergency stop (param stabilizer.stop), so
  * that no setpoint of any priority can spin the motors again; the firmware
  * keeps them locked until a reboot, and the app refuses a takeoff while the
  * supervisor is locked (SM_RESULT_REFUSED_PREFLIGHT).
@@ -74,8 +74,8 @@
 #define EXT_POSE_FRESH_MS 1000u
 /* Estimator settled: each velocity variance spreads less than this... */
 #define ESTIMATOR_SETTLED_SPREAD 0.001f
-/* ...over this many ticks (0.5 s). */
-#define ESTIMATOR_WINDOW_TICKS 50
+/* ...over this many ticks (0.3 s). */
+#define ESTIMATOR_WINDOW_TICKS 30
 
 static sm_t sm; /* ~470 bytes: static, not on the 1.4 KB task stack */
 
@@ -374,7 +374,7 @@ static void lookUpFirmwareVariables(void) {
   idVarPZ = logGetVarId("kalman", "varPZ");
   idExtPoseTick = logGetVarId("locSrvZ", "tick");
   idResetEstimation = paramGetVarId("kalman", "resetEstimation");
-  idEmergencyStop = paramGetVarId("supervisor", "stop");
+  idEmergencyStop = paramGetVarId("stabilizer", "stop"); /* the supervisor's */
   idFlowDeck = paramGetVarId("deck", "bcFlow");
   idFlow2Deck = paramGetVarId("deck", "bcFlow2");
   idLighthouseDeck = paramGetVarId("deck", "bcLighthouse4");
@@ -386,6 +386,9 @@ void appMain(void) {
   paramsFromConfig();
   lookUpFirmwareVariables();
   estimatorWatchRestart();
+  if (!PARAM_VARID_IS_VALID(idEmergencyStop) || !PARAM_VARID_IS_VALID(idResetEstimation)) {
+    DEBUG_PRINT("nanonav: WARNING: no stabilizer.stop or kalman.resetEstimation param\n");
+  }
   DEBUG_PRINT("nanonav: waiting for the OCU on the app channel (setpoint priority %d)\n",
               NANONAV_SETPOINT_PRIORITY);
 

@@ -593,6 +593,15 @@ class CflibLink(_LinkBase):
 
     # -- send
 
+    async def send_crtp(self, port: int, channel: int, payload: bytes) -> None:
+        """Sends one CRTP packet on another port than the app channel, in order
+        with the app-channel packets: a commander setpoint, a high-level
+        commander command (what cfclient or cflib would send beside the OCU)."""
+        if not (0 <= port <= 15 and 0 <= channel <= 3):
+            raise ValueError(f"CRTP port 0..15 and channel 0..3, got {port}, {channel}")
+        self._check_usable()
+        await self._send_impl(payload, header=((port & 0x0F) << 4) | 0x0C | (channel & 0x03))
+
     async def _send_impl(self, data: bytes, header: int | None = None) -> None:
         assert self._loop is not None and self._executor is not None
         await self._loop.run_in_executor(self._executor, self._send_blocking, data, header)

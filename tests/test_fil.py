@@ -1,0 +1,354 @@
+"""Firmware in the loop: the app inside the real Crazyflie firmware (`cf2`,
+the CrazySim fork's native build with the app linked in), on the rigid-body
+bridge, flown by the OCU's own code over cflib's ``udp://``.
+
+Each test boots its own cf2 (an emergency stop locks the supervisor until a
+reboot, as on the drone). Real time: the firmware's FreeRTOS ticks are wall
+clock. Skipped where the firmware snapshot or a compiler is missing, except
+with CI=true (tests/fil_support.py).
+"""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import dataclasses
+import math
+import os
+import signal
+import sys
+import time
+from collections.abc import AsyncIterator, Callable
+from pathlib import Path
+
+import pytest
+from cflib.crazyflie.commander import Commander
+from cflib.crazyflie.high_level_commander import HighLevelCommander
+
+from ocu.firmware import CommandResult, Event, State, StateFlag
+from ocu.mission import DroneLink
+from ocu.protocol import Command, CommandKind, Detection, ObstacleClass, waypoint_chunks
+from ocu.protocol import State as StateMsg
+from ocu.radio import CflibLink
+from ocu.sim.demo import run_demo
+from ocu.sim.fil import build
+from ocu.sim.fil.runtime import FilBackend
+from ocu.sim.runtime import SimConfig, SimRuntime
+from ocu.sim.world import paper_scenario
+from tests import fil_support
+
+pytestmark = [pytest.mark.firmware, pytest.mark.integration, pytest.mark.timeout(240)]
+
+LARGE = paper_scenario(ObstacleClass.LARGE)
+EMPTY = dataclasses.replace(LARGE, obstacles=())
+HEIGHT = 0.5  # m, the commanded takeoff height
+SAMPLE_S = 0.02
+
+
+class Pilot:
+    """The OCU's side of the app channel, reduced to what a test drives:
+    commands resent until STATE confirms them, and detections at camera rate."""
+
+    def __init__(self, link: CflibLink) -> None:
+        self.link = link
+        self.drone = DroneLink(link)
+        self.seq = 0
+        self._perception: asyncio.Task[None] | None = None
+
+    def start(self) -> None:
+        self.drone.start()
+
+    async def stop(self) -> None:
+        self.stop_perceiving()
+        await self.drone.stop()
+
+    @property
+    def state(self) -> StateMsg | None:
+        return self.drone.status.state
+
+    async def wait(self, predicate: Callable[[StateMsg], bool], timeout: float) -> StateMsg:
+        return await self.drone.wait_for(predicate, timeout, "the test's condition")
+
+    async def command(self, kind: CommandKind, arg: float = 0.0) -> CommandResult:
+        self.seq += 1
+        packet = Command(seq=self.seq, command=kind, arg=arg).serialize()
+        deadline = time.monotonic() + 3.0
+        while time.monotonic() < deadline:
+            await self.link.send(packet)
+            s = self.state
+            if s is not None and s.last_cmd_seq == self.seq and s.last_cmd_result:
+                return CommandResult(s.last_cmd_result)
+            await asyncio.sleep(0.05)
+        raise AssertionError(f"{kind.name} was never confirmed")
+
+    async def upload(self, points: list[tuple[float, float]]) -> None:
+        for chunk in waypoint_chunks(1, points):
+            await self.link.send(chunk.serialize())
+        await self.wait(lambda s: s.waypoint_count == len(points), 3.0)
+
+    def perceive(self, period_s: float = 0.1) -> None:
+        """ "No obstacle" detections at camera rate, as the OCU's pipeline would send."""
+
+        async def run() -> None:
+            frame = 0
+            while True:
+                frame += 1
+                await self.link.send(Detection.none(frame, 0, 324, 244).serialize())
+                await asyncio.sleep(period_s)
+
+        self._perception = asyncio.get_running_loop().create_task(run())
+
+    def stop_perceiving(self) -> None:
+        if self._perception is not None:
+            self._perception.cancel()
+            self._perception = None
+
+
+class CrtpShim:
+    """What cflib's Commander and HighLevelCommander need of a Crazyflie: a
+    send_packet. The packets they build go out through the OCU's link."""
+
+    def __init__(self, link: CflibLink) -> None:
+        self.link = link
+        self.sent: list[asyncio.Task[None]] = []
+
+    def send_packet(self, pk: object) -> None:
+        port, channel, data = pk.port, pk.channel, bytes(pk.data)  # type: ignore[attr-defined]
+        self.sent.append(
+            asyncio.get_running_loop().create_task(self.link.send_crtp(port, channel, data))
+        )
+
+    async def flush(self) -> None:
+        await asyncio.gather(*self.sent)
+        self.sent.clear()
+
+
+@contextlib.asynccontextmanager
+async def fil_drone(
+    run_dir: Path, scenario=EMPTY, cf2: Path | None = None
+) -> AsyncIterator[tuple[SimRuntime, FilBackend, Pilot]]:
+    exe = cf2 or fil_support.cf2_build().exe
+    config = SimConfig(scenario=scenario, deck_port=0, radio_port=0)
+    backend = FilBackend(config, exe, run_dir)
+    runtime = SimRuntime(config, backend=backend)
+    await runtime.start()
+    link = CflibLink(runtime.radio_uri)
+    pilot = Pilot(link)
+    try:
+        await link.open()
+        pilot.start()
+        await pilot.wait(lambda s: bool(s.flags & StateFlag.CAN_TAKE_OFF), 10.0)
+        yield runtime, backend, pilot
+    finally:
+        await pilot.stop()
+        await link.close()
+        await runtime.stop()
+
+
+async def truth_until(
+    backend: FilBackend, predicate: Callable[[object], bool], timeout: float
+) -> float | None:
+    """Seconds until predicate(snapshot) holds, or None after timeout."""
+    t0 = time.monotonic()
+    while time.monotonic() - t0 < timeout:
+        if predicate(backend.bridge.snapshot()):
+            return time.monotonic() - t0
+        await asyncio.sleep(SAMPLE_S)
+    return None
+
+
+async def sample_truth(backend: FilBackend, seconds: float) -> list[object]:
+    out = []
+    t0 = time.monotonic()
+    while time.monotonic() - t0 < seconds:
+        out.append(backend.bridge.snapshot())
+        await asyncio.sleep(SAMPLE_S)
+    return out
+
+
+async def hover(backend: FilBackend, pilot: Pilot) -> float:
+    """Takes off to HEIGHT; returns the seconds from TAKEOFF to the height."""
+    pilot.perceive()  # keeps the link alive, as the OCU's detections do
+    assert await pilot.command(CommandKind.TAKEOFF, HEIGHT) == CommandResult.ACCEPTED
+    took = await truth_until(backend, lambda s: abs(s.truth.z - HEIGHT) <= 0.1, 8.0)
+    assert took is not None, (
+        f"never reached the takeoff height: z {backend.bridge.snapshot().truth.z:.3f} m, "
+        f"state {pilot.state}, console tail {list(backend.process.lines)[-8:]}"
+    )
+    await pilot.wait(lambda s: s.state == State.HOVERING, 5.0)
+    return took
+
+
+def fil_log(message: str) -> None:
+    """Measured figures, in the test log (`pytest -s`, and CI's output)."""
+    print(f"[fil] {message}", file=sys.stderr)
+
+
+async def test_takeoff_reaches_the_commanded_height_within_3_s_and_hovers(tmp_path):
+    async with fil_drone(tmp_path) as (_runtime, backend, pilot):
+        took = await hover(backend, pilot)
+        zs = [s.truth.z for s in await sample_truth(backend, 2.0)]
+        fil_log(
+            f"takeoff to {HEIGHT} m in {took:.2f} s (estimator reset and settling included); "
+            f"hover z {min(zs):.3f}..{max(zs):.3f} m; cf2 starts {backend.boot_starts}"
+        )
+        assert took <= 3.0
+        assert max(abs(z - HEIGHT) for z in zs) <= 0.1
+        assert pilot.state is not None and StateFlag.AIRBORNE in StateFlag(pilot.state.flags)
+
+
+async def test_the_drone_holds_within_half_a_second_of_losing_the_deck_stream(tmp_path):
+    async with fil_drone(tmp_path) as (_runtime, backend, pilot):
+        await hover(backend, pilot)
+        await pilot.upload([(4.0, 0.0)])
+        assert await pilot.command(CommandKind.START) == CommandResult.ACCEPTED
+        await asyncio.sleep(1.5)  # flying towards B
+        speed = math.hypot(*backend.bridge.snapshot().velocity[:2])
+        assert speed > 0.2, "the planner was not flying"
+        pilot.stop_perceiving()  # the deck stream is gone: no more detections
+        lost = time.monotonic()
+        s = await pilot.wait(lambda s: bool(s.flags & StateFlag.PERCEPTION_HOLD), 2.0)
+        held_after = time.monotonic() - lost
+        before = backend.bridge.snapshot().truth
+        held = await sample_truth(backend, 2.0)
+        drift = max(math.dist((before.x, before.y), (h.truth.x, h.truth.y)) for h in held)
+        fil_log(
+            f"deck lost at {speed:.2f} m/s: hold after {held_after:.2f} s, then at most "
+            f"{drift:.2f} m from there in 2 s"
+        )
+        assert s.state == State.READY
+        assert held_after <= 0.5 + 0.15  # the 0.5 s timeout, a tick and the radio
+        assert drift < 0.5  # braking from ~1 m/s, then holding
+
+
+async def test_emergency_stops_the_motors_while_a_crtp_setpoint_stream_runs(tmp_path):
+    async with fil_drone(tmp_path) as (_runtime, backend, pilot):
+        await hover(backend, pilot)
+        shim = CrtpShim(pilot.link)
+        commander = Commander(shim)  # type: ignore[arg-type]
+
+        async def stream() -> None:  # a gamepad in cfclient: thrust well above hover
+            while True:
+                commander.send_setpoint(0.0, 0.0, 0.0, 45000)
+                await shim.flush()
+                await asyncio.sleep(0.01)
+
+        streamer = asyncio.get_running_loop().create_task(stream())
+        try:
+            await asyncio.sleep(0.5)
+            assert await pilot.command(CommandKind.EMERGENCY) == CommandResult.ACCEPTED
+            stopped = await truth_until(backend, lambda s: max(s.pwm) == 0, 1.0)
+            after = await sample_truth(backend, 2.0)
+        finally:
+            streamer.cancel()
+        fil_log(f"emergency: motors 0 after {stopped} s with a CRTP stream at thrust 45000")
+        assert stopped is not None and stopped <= 0.2
+        assert all(max(s.pwm) == 0 for s in after)  # the stream never restarts them
+        assert after[-1].truth.z < 0.05
+        s = await pilot.wait(lambda s: s.state == State.GROUND, 1.0)
+        assert StateFlag.EMERGENCY in StateFlag(s.flags)
+        # The supervisor is locked until a reboot: no takeoff, and the OCU is told.
+        await pilot.wait(lambda s: not s.flags & StateFlag.CAN_TAKE_OFF, 2.0)
+        assert await pilot.command(CommandKind.TAKEOFF, HEIGHT) == (CommandResult.REFUSED_PREFLIGHT)
+
+
+async def test_the_commander_is_given_back_after_landing(tmp_path):
+    # After the app's flight, a high-level-commander takeoff sent with cflib's
+    # own HighLevelCommander flies: the app no longer holds the commander.
+    async with fil_drone(tmp_path) as (_runtime, backend, pilot):
+        await hover(backend, pilot)
+        assert await pilot.command(CommandKind.STOP) == CommandResult.ACCEPTED
+        await pilot.wait(lambda s: s.state == State.GROUND, 8.0)
+        landed = await truth_until(backend, lambda s: s.truth.z < 0.03, 3.0)
+        assert landed is not None
+        await asyncio.sleep(1.0)  # the app's release_ms, and a margin
+        shim = CrtpShim(pilot.link)
+        hlc = HighLevelCommander(shim)  # type: ignore[arg-type]
+        hlc.takeoff(0.4, 2.0)
+        await shim.flush()
+        climbed = await truth_until(backend, lambda s: s.truth.z > 0.3, 4.0)
+        fil_log(f"high-level-commander takeoff after the app's landing: 0.3 m after {climbed} s")
+        assert climbed is not None
+        hlc.land(0.0, 2.0)
+        await shim.flush()
+
+
+async def test_a_killed_ocu_lands_the_drone(tmp_path):
+    # `nanonav fly` is killed (SIGKILL: no landing command of its own) while
+    # the planner flies; the app's link watchdog lands the drone.
+    async with fil_drone(tmp_path) as (runtime, backend, pilot):
+        await pilot.stop()  # this test's own link stays silent from here on
+        await pilot.link.close()
+        host, port = runtime.deck_address
+        env = dict(os.environ, PYTHONUNBUFFERED="1")
+        ocu = await asyncio.create_subprocess_exec(
+            sys.executable,
+            "-m",
+            "ocu.cli",
+            "fly",
+            "--deck",
+            f"{host}:{port}",
+            "--radio",
+            runtime.radio_uri,
+            "--waypoints",
+            "4,0",
+            "--height",
+            str(HEIGHT),
+            "--runs",
+            str(tmp_path / "runs"),
+            stdout=asyncio.subprocess.DEVNULL,
+            stderr=asyncio.subprocess.DEVNULL,
+            env=env,
+        )
+        try:
+            deadline = time.monotonic() + 40.0
+            while runtime.sm.state != State.READY and time.monotonic() < deadline:
+                await asyncio.sleep(0.05)
+            assert runtime.sm.state == State.READY, "the OCU never started the mission"
+            await asyncio.sleep(1.0)
+        finally:
+            with contextlib.suppress(ProcessLookupError):
+                ocu.send_signal(signal.SIGKILL)
+            await ocu.wait()
+        killed = time.monotonic()
+        while runtime.sm.state != State.STOPPING and time.monotonic() - killed < 6.0:
+            await asyncio.sleep(0.02)
+        landing = time.monotonic() - killed
+        on_floor = await truth_until(backend, lambda s: s.truth.z < 0.05, 6.0)
+        fil_log(f"OCU killed: landing began after {landing:.2f} s, on the floor {on_floor} s later")
+        assert runtime.sm.last_event in (Event.LINK_LOST, Event.LANDED)
+        assert landing <= 3.0 + 0.3  # the app's 3 s link timeout
+        assert on_floor is not None and on_floor <= 3.0
+
+
+async def test_the_old_priority_would_cut_the_motors(tmp_path):
+    # Regression: at COMMANDER_PRIORITY_HIGHLEVEL (1) the idle high-level
+    # commander's null setpoint overwrites the app's on every step: the
+    # takeoff is accepted, the motors never start.
+    fil_support.require_snapshot(build.SITL.tarball)
+    cf2 = build.build_cf2(priority=1, log=lambda _m: None)
+    async with fil_drone(tmp_path, cf2=cf2) as (_runtime, backend, pilot):
+        pilot.perceive()
+        assert await pilot.command(CommandKind.TAKEOFF, HEIGHT) == CommandResult.ACCEPTED
+        samples = await sample_truth(backend, 4.0)
+        fil_log(f"priority 1: highest z {max(s.truth.z for s in samples):.3f} m in 4 s")
+        assert max(s.truth.z for s in samples) < 0.02
+        assert all(max(s.pwm) == 0 for s in samples[len(samples) // 2 :])
+        assert pilot.state is not None and pilot.state.state != State.HOVERING
+
+
+async def test_the_paper_scenario_is_flown_to_b_through_the_real_firmware(tmp_path):
+    result = await run_demo(
+        LARGE,
+        None,  # the oracle: this test is about the firmware, not the detector
+        runs_root=tmp_path,
+        name="fil",
+        firmware=fil_support.cf2_build().exe,
+    )
+    o = result.outcome
+    fil_log(
+        f"paper large through cf2: completed {result.report.completed}, collision "
+        f"{o.collision}, path {o.path_length_m:.2f} m, completion {o.completion_s} s"
+    )
+    assert result.ok, (o, result.report.drones[0].result if result.report.drones else None)
+    assert (result.folder / "cf2.log").is_file() and (result.folder / "topview.png").is_file()
