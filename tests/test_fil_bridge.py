@@ -1,8 +1,9 @@
 """The FIL bridge with a real SITL firmware: stock cf2, flown through cflib.
 
-Needs a cf2 binary (the CrazySim fork's native SITL build, spec/fil.md) named by
-NANONAV_CF2; without one the tests skip, except under CI=true, where a missing
-firmware is a failure. Ports are ephemeral, so the tests run beside others.
+Flies the cf2 named by NANONAV_CF2 (e.g. a stock SITL build, spec/fil.md), or
+else the project's own build (tests/fil_support.py: skipped where the snapshot
+or a compiler is missing, a failure under CI=true). Ports are ephemeral, so
+the tests run beside others.
 """
 
 from __future__ import annotations
@@ -19,6 +20,7 @@ import pytest
 
 from ocu.sim.drone import DroneParams
 from ocu.sim.fil.bridge import FilBridge, enable_cflib_udp_resend
+from tests import fil_support
 
 pytestmark = [pytest.mark.firmware, pytest.mark.timeout(120)]
 
@@ -39,10 +41,11 @@ def cf2_binary() -> Path:
     path = Path(name) if name else None
     if path is not None and path.is_file() and os.access(path, os.X_OK):
         return path
-    why = f"NANONAV_CF2={name} is not an executable" if name else "NANONAV_CF2 is not set"
-    if os.environ.get("CI") == "true":
-        pytest.fail(f"a SITL cf2 is required under CI: {why}")
-    pytest.skip(f"no SITL firmware: {why} (build cf2 per spec/fil.md)")
+    if name:
+        pytest.fail(f"NANONAV_CF2={name} is not an executable")
+    # The project's own build (the app linked in: it leaves the commander
+    # alone until the OCU's takeoff, so cflib flies it as a stock firmware).
+    return fil_support.cf2_build().exe
 
 
 @contextlib.contextmanager

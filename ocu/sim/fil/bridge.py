@@ -6,8 +6,10 @@ For drone N it binds two UDP sockets on loopback: the simulator's port
 the firmware (IMU at 1 kHz, baro at 50 Hz, the drifted external pose at 200 Hz,
 spec/fil.md), applies the firmware's motor packets to the rigid body
 (ocu.sim.fil.rigid_body), and relays every other CRTP packet both ways between
-``cf2`` and cflib. cflib (0.1.x) sends no handshake; its address is learnt from
-its first datagram, and a later datagram from a new port (a reconnect) moves it.
+``cf2`` and cflib. cflib (0.1.x) sends no handshake; a client's address is learnt
+from its first datagram. Up to MAX_CLIENTS clients are served at once (the OCU,
+and a log or param client such as cfclient beside it; the oldest silent one
+makes room for a reconnect): each gets every downlink packet.
 
 Timing. ``cf2`` is not lockstepped: FreeRTOS ticks are wall clock, while the
 stabilizer steps once per IMU packet and its controllers assume 1 ms per step.
@@ -90,6 +92,8 @@ SIM_BASE_PORT = 19950  # cf2 sends to 19950 + N (spec/fil.md)
 RADIO_BASE_PORT = 19850  # cflib's udp://127.0.0.1:19850 + N
 
 SOCKET_BUFFER_BYTES = 4 << 20
+#: cflib clients served at once (the OCU, a logger or cfclient beside it).
+MAX_CLIENTS = 4
 _MAX_DATAGRAM = 2048
 
 
@@ -345,7 +349,10 @@ class _Loop:
         self.to_cf2 = _Outbox(self.sim, stats_arr)
         self.to_client = _Outbox(self.radio, stats_arr)
         self.cf2: tuple[str, int] | None = None
-        self.client: tuple[str, int] | None = None
+        # cflib clients, most recent last: the OCU, and a log or param client
+        # beside it (cfclient next to the OCU). Every downlink packet goes to
+        # each; each one's uplink goes to cf2.
+        self.clients: list[tuple[str, int]] = []
         self.faults = Faults()
         self.firmware_pwm = (0, 0, 0, 0)
         self.running = True
@@ -374,10 +381,10 @@ class _Loop:
                 self.firmware_pwm = msg.as_tuple()
                 self._apply_pwm()
             elif isinstance(msg, sitl.Relay):
-                if self.client is None:
+                if not self.clients:
                     stats[idx["dropped_no_client"]] += 1
-                else:
-                    self.to_client.send(msg.datagram, self.client)
+                for client in self.clients:
+                    self.to_client.send(msg.datagram, client)
                     stats[idx["to_radio"]] += 1
                 if msg.port == APP_PORT and msg.channel == APP_CHANNEL:
                     stats[idx["app_observed"]] += 1
@@ -405,8 +412,12 @@ class _Loop:
                 continue
             if not data:
                 continue  # cflib drops empty datagrams too; nothing to relay
-            if addr != self.client:
-                self.client = addr
+            if not self.clients or addr != self.clients[-1]:
+                if addr in self.clients:
+                    self.clients.remove(addr)
+                elif len(self.clients) >= MAX_CLIENTS:
+                    self.clients.pop(0)  # the longest silent: a client that went away
+                self.clients.append(addr)
                 stats[idx["client_port"]] = addr[1]
             if self.cf2 is None:
                 stats[idx["dropped_no_firmware"]] += 1
