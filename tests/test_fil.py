@@ -129,7 +129,7 @@ async def fil_drone(
 ) -> AsyncIterator[tuple[SimRuntime, FilBackend, Pilot]]:
     exe = cf2 or fil_support.cf2_build().exe
     config = SimConfig(scenario=scenario, deck_port=0, radio_port=0)
-    backend = FilBackend(config, exe, run_dir)
+    backend = FilBackend(config, exe, run_dir, firmware_client=False)
     runtime = SimRuntime(config, backend=backend)
     await runtime.start()
     link = CflibLink(runtime.radio_uri)

@@ -35,6 +35,7 @@ from ocu.sim.drone import (
     signed_distance,
 )
 from ocu.sim.fil.bridge import Faults, FilBridge
+from ocu.sim.fil.fwlog import PARAMS_FROM_PLANNER, FirmwareClient
 from ocu.sim.fil.process import Cf2Process
 
 log = logging.getLogger(__name__)
@@ -171,7 +172,13 @@ class FilBackend:
         index: int = 0,
         boot_timeout_s: float = BOOT_TIMEOUT_S,
         boot_attempts: int = BOOT_ATTEMPTS,
+        firmware_client: bool = True,
     ) -> None:
+        """``firmware_client``: connect a cflib client beside the OCU that sets
+        the app's params from ``config.planner`` and logs the firmware's
+        variables to ``firmware_log.csv`` (ocu.sim.fil.fwlog); it costs the TOC
+        download, a second or two after the boot. Without it the app flies its
+        default parameters."""
         self.config = config
         self.cf2_path = Path(cf2)
         self.run_dir = Path(run_dir)
@@ -191,6 +198,12 @@ class FilBackend:
         self.drone = FilDrone(self.bridge, config.drone)
         self.process: Cf2Process | None = None
         self.boot_starts = 0  # cf2 starts the boot took (1 = no restart)
+        self.client: FirmwareClient | None = None
+        if firmware_client:
+            params = {k: v for k, v in config.planner.items() if k in PARAMS_FROM_PLANNER}
+            self.client = FirmwareClient("", self.run_dir / "firmware_log.csv", params)
+        elif config.planner:
+            log.warning("FIL without a firmware client: %s not set on the app", config.planner)
 
     @property
     def radio_uri(self) -> str:
@@ -206,6 +219,9 @@ class FilBackend:
             )
             # The estimator and the app need the sensor stream a moment more.
             await asyncio.wait_for(self.bridge.calibrated.wait(), self.boot_timeout_s)
+            if self.client is not None:
+                self.client.uri = self.radio_uri
+                await asyncio.to_thread(self.client.connect)
         except BaseException:
             await self.stop()
             raise
@@ -234,6 +250,8 @@ class FilBackend:
             on_tick()
 
     async def stop(self) -> None:
+        if self.client is not None:
+            await asyncio.to_thread(self.client.close)
         if self.process is not None:
             await self.process.close()
         await self.bridge.close()
