@@ -23,7 +23,7 @@ from ocu.detector import Detector
 from ocu.mission import MissionTimeouts
 from ocu.server import DroneSpec, FlightReport, fly
 from ocu.sim.oracle import OracleDetector, OracleErrors
-from ocu.sim.report import plot_latency, plot_topview
+from ocu.sim.report import plot_firmware_log, plot_latency, plot_topview
 from ocu.sim.runtime import SimConfig, SimOutcome, SimRuntime
 from ocu.sim.world import Scenario
 from ocu.telemetry import EventKind, RunLog, format_summary, load_jsonl
@@ -167,6 +167,8 @@ def write_artifacts(
     )
     frames = load_jsonl(folder / "frames.jsonl") if (folder / "frames.jsonl").exists() else []
     plot_latency(frames, folder / "latency.png")
+    if (folder / "firmware_log.csv").is_file():
+        plot_firmware_log(folder / "firmware_log.csv", folder / "firmware.png")
     (folder / "outcome.json").write_text(json.dumps(_jsonable(asdict(outcome)), indent=1))
     (folder / "summary.txt").write_text(summary_text(scenario, outcome, report, detector) + "\n")
 

@@ -126,3 +126,55 @@ def plot_latency(frames: Sequence[dict[str, Any]], out: Path) -> Path:
     fig.savefig(out, dpi=120)
     plt.close(fig)
     return out
+
+
+#: supervisor.info bits (the firmware's supervisor.c), for the firmware plot.
+SUPERVISOR_BITS = (
+    "can arm",
+    "armed",
+    "auto-arm",
+    "can fly",
+    "flying",
+    "tumbled",
+    "locked",
+    "crashed",
+)
+
+
+def plot_firmware_log(csv_path: Path, out: Path) -> Path:
+    """The real firmware's log variables of a firmware-in-the-loop flight
+    (ocu.sim.fil.fwlog): thrust and estimated height over time, and the
+    supervisor's state bits as lanes."""
+    import csv
+
+    plt = _pyplot()
+    with csv_path.open() as f:
+        rows = list(csv.DictReader(f))
+
+    def column(name: str) -> list[float]:
+        return [float(r[name]) if r.get(name) not in (None, "") else float("nan") for r in rows]
+
+    t = column("t_s")
+    fig, (ax1, ax3) = plt.subplots(
+        2, 1, figsize=(9, 5.2), sharex=True, gridspec_kw={"height_ratios": [2, 1]}
+    )
+    ax1.plot(t, column("stabilizer.thrust"), color="tab:red", lw=1)
+    ax1.set_ylabel("stabilizer.thrust", color="tab:red")
+    ax2 = ax1.twinx()
+    ax2.plot(t, column("stateEstimate.z"), color="tab:blue", lw=1)
+    ax2.set_ylabel("stateEstimate.z (m)", color="tab:blue")
+    ax1.set_title("the real firmware's log variables (firmware in the loop)")
+    info = [int(v) if v == v else 0 for v in column("supervisor.info")]
+    for bit, name in enumerate(SUPERVISOR_BITS):
+        on = [bit if (i >> bit) & 1 else float("nan") for i in info]
+        ax3.plot(t, on, lw=4, solid_capstyle="butt")
+    ax3.set_yticks(range(len(SUPERVISOR_BITS)), SUPERVISOR_BITS, fontsize=7)
+    ax3.set_ylim(-0.5, len(SUPERVISOR_BITS) - 0.5)
+    ax3.set_xlabel("time (s)")
+    ax3.set_title("supervisor.info", fontsize=9)
+    fig.tight_layout()
+    fig.subplots_adjust(right=0.88)  # room for the twin axis' label
+    out.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(out, dpi=120)
+    plt.close(fig)
+    return out
