@@ -165,7 +165,7 @@ def plot_firmware_log(csv_path: Path, out: Path) -> Path:
     ax2.set_ylabel("stateEstimate.z (m)", color="tab:blue")
     ax1.set_title("the real firmware's log variables (firmware in the loop)")
     info = [int(v) if v == v else 0 for v in column("supervisor.info")]
-    for bit, name in enumerate(SUPERVISOR_BITS):
+    for bit in range(len(SUPERVISOR_BITS)):
         on = [bit if (i >> bit) & 1 else float("nan") for i in info]
         ax3.plot(t, on, lw=4, solid_capstyle="butt")
     ax3.set_yticks(range(len(SUPERVISOR_BITS)), SUPERVISOR_BITS, fontsize=7)
