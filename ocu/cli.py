@@ -61,21 +61,57 @@ def _detector(choice: str):
     return OnnxDetector(DEFAULT_MODEL if choice == "model" else Path(choice))
 
 
+def _firmware(args: argparse.Namespace, command: str) -> Path | None:
+    """The cf2 to fly with --firmware: --cf2, or the project's build (cached
+    under build/fil; the first build takes about half a minute). None without
+    --firmware; BuildError where it cannot be built."""
+    if not args.firmware:
+        return None
+    if args.cf2 is not None:
+        if not args.cf2.is_file():
+            raise ValueError(f"--cf2 {args.cf2}: no such file")
+        return args.cf2
+    from ocu.sim.fil.build import build_cf2
+
+    print(f"nanonav {command}: the Crazyflie firmware with the app (SITL build, cached)")
+    return build_cf2(log=lambda line: print(f"  {line}"))
+
+
+def _add_firmware_options(p: argparse.ArgumentParser) -> None:
+    p.add_argument(
+        "--firmware",
+        action="store_true",
+        help="fly the real Crazyflie firmware (the CrazySim fork's native build, the app "
+        "linked in) on a rigid-body Crazyflie instead of the kinematic drone: firmware in "
+        "the loop, real time (docs/firmware.md)",
+    )
+    p.add_argument(
+        "--cf2", type=Path, default=None, help="with --firmware: a cf2 to run instead of building"
+    )
+
+
 def _cmd_demo(args: argparse.Namespace) -> int:
     import asyncio
 
     from ocu.sim.demo import run_demo
+    from ocu.sim.fil.build import BuildError
     from ocu.sim.world import load_scenario
 
     _setup_logging(args.verbose, quiet=not args.verbose)
     try:
         scenario = load_scenario(args.scenario)
         detector = _detector(args.detector)
+        firmware = _firmware(args, "demo")
     except (OSError, ValueError) as exc:
         print(f"nanonav demo: {exc}")
         return 2
+    except BuildError as exc:
+        print(f"nanonav demo: the firmware could not be built: {exc}")
+        return 1
     print(
-        f"nanonav demo: simulator + OCU over real sockets, scenario {scenario.name}, "
+        f"nanonav demo: simulator + OCU over real sockets, "
+        f"{'the real firmware in the loop' if firmware else 'kinematic drone'}, "
+        f"scenario {scenario.name}, "
         f"{args.format.upper()} frames, k_vel {args.k_vel}, margin {args.margin_px:g} px, "
         f"detector {'oracle' if detector is None else detector.name}"
     )
@@ -89,6 +125,7 @@ def _cmd_demo(args: argparse.Namespace) -> int:
                 fmt=_format(args.format),
                 seed=args.seed,
                 runs_root=args.runs,
+                firmware=firmware,
             )
         )
     except KeyboardInterrupt:
@@ -103,11 +140,13 @@ def _cmd_sim(args: argparse.Namespace) -> int:
     import asyncio
 
     from ocu.crtp_udp import Impairment
+    from ocu.sim.fil.build import BuildError
     from ocu.sim.runtime import SimConfig, SimRuntime
     from ocu.sim.world import load_scenario
 
     _setup_logging(args.verbose)
     try:
+        firmware = _firmware(args, "sim")
         scenario = load_scenario(args.scenario)
         config = SimConfig(
             scenario=scenario,
@@ -126,9 +165,23 @@ def _cmd_sim(args: argparse.Namespace) -> int:
     except (OSError, ValueError) as exc:
         print(f"nanonav sim: {exc}")
         return 2
+    except BuildError as exc:
+        print(f"nanonav sim: the firmware could not be built: {exc}")
+        return 1
+    if firmware is not None and (args.loss or args.latency_ms):
+        print("nanonav sim: --loss and --latency-ms apply to the kinematic drone only")
+        return 2
 
     async def serve() -> None:
-        runtime = SimRuntime(config)
+        backend = None
+        if firmware is not None:
+            from ocu.sim.fil.runtime import FilBackend
+            from ocu.telemetry import run_folder_name
+
+            folder = args.runs / run_folder_name("sim-firmware")
+            backend = FilBackend(config, firmware, folder)
+            print(f"firmware console and log: {folder}")
+        runtime = SimRuntime(config, backend=backend)
         await runtime.start()
         host, port = runtime.deck_address
         print(f"simulated drone in scenario {scenario.name}")
@@ -327,6 +380,7 @@ def build_parser() -> argparse.ArgumentParser:
     demo.add_argument("--seed", type=int, default=0, help="random seed of the world (0)")
     demo.add_argument("--runs", type=Path, default=Path("runs"), help="run folders root (runs)")
     demo.add_argument("-v", "--verbose", action="store_true", help="log everything")
+    _add_firmware_options(demo)
     demo.set_defaults(func=_cmd_demo)
 
     sim = sub.add_parser(
@@ -354,7 +408,9 @@ def build_parser() -> argparse.ArgumentParser:
     sim.add_argument("--loss", type=float, default=0.0, help="radio packet loss, 0..1 (0)")
     sim.add_argument("--latency-ms", type=float, default=0.0, help="radio latency, ms (0)")
     sim.add_argument("--seed", type=int, default=0)
+    sim.add_argument("--runs", type=Path, default=Path("runs"), help="run folders root (runs)")
     sim.add_argument("-v", "--verbose", action="store_true")
+    _add_firmware_options(sim)
     sim.set_defaults(func=_cmd_sim)
 
     exp = sub.add_parser(

@@ -352,3 +352,38 @@ async def test_the_paper_scenario_is_flown_to_b_through_the_real_firmware(tmp_pa
     )
     assert result.ok, (o, result.report.drones[0].result if result.report.drones else None)
     assert (result.folder / "cf2.log").is_file() and (result.folder / "topview.png").is_file()
+
+
+async def test_cf2_dies_with_a_killed_parent(tmp_path):
+    # SIGKILL of the simulator (no close(), no atexit): cf2 must not be left
+    # spinning at a third of a core.
+    exe = fil_support.cf2_build().exe
+    script = (
+        "import asyncio, sys\n"
+        "from pathlib import Path\n"
+        "from ocu.sim.fil.process import Cf2Process\n"
+        "async def main():\n"
+        f"    p = Cf2Process(Path({str(exe)!r}), {fil_support.free_udp_port()}, "
+        f"Path({str(tmp_path)!r}))\n"
+        "    await p.start()\n"
+        "    print(p.pid, flush=True)\n"
+        "    await asyncio.sleep(60)\n"
+        "asyncio.run(main())\n"
+    )
+    parent = await asyncio.create_subprocess_exec(
+        sys.executable, "-c", script, stdout=asyncio.subprocess.PIPE
+    )
+    assert parent.stdout is not None
+    pid = int(await asyncio.wait_for(parent.stdout.readline(), 20.0))
+    os.kill(pid, 0)  # cf2 runs
+    parent.kill()
+    await parent.wait()
+    for _ in range(100):
+        try:
+            os.kill(pid, 0)
+        except ProcessLookupError:
+            break
+        await asyncio.sleep(0.02)
+    else:
+        os.kill(pid, signal.SIGKILL)
+        pytest.fail(f"cf2 (pid {pid}) outlived its killed parent")

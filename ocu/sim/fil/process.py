@@ -29,6 +29,7 @@ import re
 import shutil
 import signal
 import subprocess
+import sys
 import time
 import weakref
 from collections.abc import Awaitable, Callable
@@ -57,6 +58,17 @@ def _kill_all_at_exit() -> None:
 
 
 atexit.register(_kill_all_at_exit)
+
+
+def _die_with_parent() -> None:
+    """In the child before exec: SIGKILL when the parent dies, even by SIGKILL
+    (where neither close() nor atexit runs), so no cf2 is ever left spinning."""
+    if sys.platform.startswith("linux"):
+        import ctypes
+
+        pr_set_pdeathsig = 1
+        with contextlib.suppress(OSError, AttributeError):
+            ctypes.CDLL(None, use_errno=True).prctl(pr_set_pdeathsig, signal.SIGKILL)
 
 
 class Cf2Process:
@@ -140,6 +152,7 @@ class Cf2Process:
             stderr=subprocess.STDOUT,
             env={**os.environ, **self.extra_env},
             start_new_session=True,  # a terminal's Ctrl-C reaches the parent only
+            preexec_fn=_die_with_parent,
         )
         _LIVE.add(self)
         self.pids.append(self._proc.pid)
