@@ -387,3 +387,47 @@ async def test_cf2_dies_with_a_killed_parent(tmp_path):
     else:
         os.kill(pid, signal.SIGKILL)
         pytest.fail(f"cf2 (pid {pid}) outlived its killed parent")
+
+
+async def test_a_rejected_param_is_reverted_and_cfclient_is_told(tmp_path):
+    # cfclient (here cflib's own param API, beside the OCU) sets nanonav.k_vel
+    # out of range: the app keeps its value and puts it back through the param
+    # module, so the client sees the value that is really in force.
+    from cflib.crazyflie import Crazyflie
+
+    from ocu.sim.fil.bridge import enable_cflib_udp_resend
+    from ocu.sim.fil.fwlog import CACHE_DIR
+
+    def set_and_watch(uri: str) -> list[float]:
+        import threading
+
+        import cflib.crtp
+
+        cflib.crtp.init_drivers()
+        enable_cflib_udp_resend()
+        cf = Crazyflie(rw_cache=str(CACHE_DIR))
+        connected = threading.Event()
+        cf.fully_connected.add_callback(lambda _uri: connected.set())
+        cf.open_link(uri)
+        try:
+            assert connected.wait(20.0), "cflib did not connect"
+            seen: list[float] = []
+            reverted = threading.Event()
+
+            def updated(_name: str, value: str) -> None:
+                seen.append(float(value))
+                if abs(float(value) - 1.5) < 1e-6 and any(v > 50 for v in seen):
+                    reverted.set()
+
+            cf.param.add_update_callback(group="nanonav", name="k_vel", cb=updated)
+            cf.param.set_value("nanonav.k_vel", "100")
+            reverted.wait(5.0)
+            return seen
+        finally:
+            cf.close_link()
+
+    async with fil_drone(tmp_path) as (runtime, _backend, _pilot):
+        seen = await asyncio.to_thread(set_and_watch, runtime.radio_uri)
+    fil_log(f"nanonav.k_vel set to 100: the client saw {seen}")
+    assert seen and seen[-1] == pytest.approx(1.5)
+    assert any(v > 50 for v in seen)  # the write happened, then the revert
