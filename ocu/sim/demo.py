@@ -162,7 +162,7 @@ def write_artifacts(
         truth,
         estimate,
         folder / "topview.png",
-        title=f"{scenario.name}: simulated flight ({detector} detector)",
+        title=f"{scenario.name}: {runtime.backend.description} ({detector} detector)",
         collision=hit,
     )
     frames = load_jsonl(folder / "frames.jsonl") if (folder / "frames.jsonl").exists() else []

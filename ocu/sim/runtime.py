@@ -245,6 +245,7 @@ class DroneBackend(Protocol):
 
     drone: DroneLike
     onboard: OnboardLike
+    description: str  # in words, for plots and summaries
 
     @property
     def radio_uri(self) -> str: ...
@@ -260,6 +261,8 @@ class DroneBackend(Protocol):
 class KinematicBackend:
     """The drone's C (`StateMachine` in `OnboardApp`) on a `SimDrone`, served
     every 10 ms behind a `CrtpUdpPeer`."""
+
+    description = "simulated flight, kinematic drone"
 
     def __init__(self, config: SimConfig) -> None:
         self.config = config

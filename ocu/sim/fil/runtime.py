@@ -163,6 +163,8 @@ class FilDrone:
 class FilBackend:
     """`cf2` on a `FilBridge`, behind the bridge's cflib port (`DroneBackend`)."""
 
+    description = "the real firmware in the loop"
+
     def __init__(
         self,
         config: Any,  # ocu.sim.runtime.SimConfig
