@@ -57,6 +57,7 @@ void sm_config_default(sm_config_t *cfg) {
   cfg->state_period_ms = 250;
   cfg->preflight_timeout_ms = 3000;
   cfg->release_ms = 500;
+  cfg->flight_area_m = 50.0f;
 }
 
 int sm_config_check(const sm_config_t *cfg) {
@@ -73,7 +74,8 @@ int sm_config_check(const sm_config_t *cfg) {
     }
   }
   bool ok = cfg->perception_timeout_ms > 0 && cfg->link_timeout_ms > 0 &&
-            cfg->state_period_ms > 0 && cfg->preflight_timeout_ms > 0;
+            cfg->state_period_ms > 0 && cfg->preflight_timeout_ms > 0 &&
+            cfg->flight_area_m >= 1.0f && cfg->flight_area_m <= 1000.0f;
   return ok ? SM_OK : SM_ERR_INVALID;
 }
 
@@ -193,19 +195,22 @@ static sm_result_t apply_command(sm_t *sm, uint32_t now_ms,
   }
 }
 
-static void handle_command(sm_t *sm, uint32_t now_ms, const nav_command_t *cmd) {
+/* The handlers return whether the packet counts as link (see sm.h). */
+
+static bool handle_command(sm_t *sm, uint32_t now_ms, const nav_command_t *cmd) {
   if (cmd->command == NAV_CMD_EMERGENCY) {
     /* Always obeyed, repeats included: cutting the motors twice is harmless. */
     emergency_stop(sm, now_ms);
     sm->last_cmd_seq = cmd->seq;
     sm->have_cmd = true;
     sm->last_cmd_result = SM_RESULT_ACCEPTED;
-    return;
+    return true;
   }
   if (sm->have_cmd && cmd->seq == sm->last_cmd_seq) {
-    /* A resend of a command already handled: answer again, change nothing. */
+    /* A resend of a command already handled: answer again, change nothing.
+     * The resent accepted command is the OCU's keep-alive. */
     sm->state_dirty = true;
-    return;
+    return sm->last_cmd_result == SM_RESULT_ACCEPTED;
   }
   sm_result_t result = apply_command(sm, now_ms, cmd);
   if (result == SM_RESULT_ACCEPTED && cmd->command == NAV_CMD_START) {
@@ -213,15 +218,23 @@ static void handle_command(sm_t *sm, uint32_t now_ms, const nav_command_t *cmd) 
      * hovering must not steer the first metres. */
     planner_reset_filters(&sm->planner);
   }
+  if (result == SM_RESULT_ACCEPTED && cmd->command == NAV_CMD_TAKEOFF) {
+    sm->have_frame = false; /* a new flight, maybe a new OCU: frames restart */
+  }
   sm->last_cmd_seq = cmd->seq;
   sm->have_cmd = true;
   sm->last_cmd_result = (uint8_t)result;
   emit(sm, result == SM_RESULT_ACCEPTED ? SM_EVENT_COMMAND_ACCEPTED
                                         : SM_EVENT_COMMAND_REFUSED);
+  return result == SM_RESULT_ACCEPTED;
 }
 
-static void handle_detection(sm_t *sm, uint32_t now_ms,
+static bool handle_detection(sm_t *sm, uint32_t now_ms,
                              const nav_detection_t *det) {
+  if (sm->have_frame && (int32_t)(det->frame_seq - sm->last_frame_seq) <= 0) {
+    /* A resent or reordered older frame: the planner has seen newer. */
+    return false;
+  }
   int rc;
   if (det->obstacle_class == NAV_CLASS_NONE) {
     planner_observe_none(&sm->planner);
@@ -231,26 +244,45 @@ static void handle_detection(sm_t *sm, uint32_t now_ms,
                              (float)det->img_w);
   }
   if (rc != PLANNER_OK) {
-    return; /* cannot happen after the decoder's checks; never fly on it */
+    return false; /* cannot happen after the decoder's checks; never fly on it */
   }
   sm->last_detection_ms = now_ms;
   sm->last_frame_seq = det->frame_seq;
+  sm->have_frame = true;
   if (sm->perception_hold) {
     sm->perception_hold = false;
     emit(sm, SM_EVENT_PERCEPTION_RESUMED);
   }
+  return true;
 }
 
-static void handle_waypoints(sm_t *sm, const nav_waypoints_t *wp) {
+static bool in_area(const sm_t *sm, const float *xy, int count) {
+  const float a = sm->cfg.flight_area_m;
+  for (int i = 0; i < 2 * count; i++) {
+    if (!(xy[i] >= -a && xy[i] <= a)) {
+      return false;
+    }
+  }
+  return true;
+}
+
+static bool handle_waypoints(sm_t *sm, const nav_waypoints_t *wp) {
   if (sm->plan_loaded && wp->plan_id == sm->plan_id &&
       wp->total == sm->planner.waypoint_count) {
     sm->state_dirty = true; /* a resent chunk of the loaded plan */
-    return;
+    return true;
   }
   if (sm->state == SM_STATE_READY || wp->total > PLANNER_MAX_WAYPOINTS) {
     /* Never swap the plan under a flying planner: the OCU stops first. */
     emit(sm, SM_EVENT_PLAN_REFUSED);
-    return;
+    return false;
+  }
+  if (!in_area(sm, wp->xy, wp->count)) {
+    /* The decoder takes any finite number; 1e30 m is no waypoint. */
+    sm->plan_rx_total = 0;
+    sm->plan_rx_mask = 0;
+    emit(sm, SM_EVENT_PLAN_OUT_OF_AREA);
+    return false;
   }
   if (sm->plan_rx_total == 0 || wp->plan_id != sm->plan_rx_id ||
       wp->total != sm->plan_rx_total) {
@@ -266,30 +298,33 @@ static void handle_waypoints(sm_t *sm, const nav_waypoints_t *wp) {
   }
   uint16_t full = (uint16_t)((1u << sm->plan_rx_total) - 1u);
   if (sm->plan_rx_mask != full) {
-    return;
+    return true;
   }
-  if (planner_set_waypoints(&sm->planner, sm->plan_rx_xy, sm->plan_rx_total) !=
-      PLANNER_OK) {
-    emit(sm, SM_EVENT_PLAN_REFUSED);
-  } else {
+  bool loaded = planner_set_waypoints(&sm->planner, sm->plan_rx_xy,
+                                      sm->plan_rx_total) == PLANNER_OK;
+  if (loaded) {
     sm->plan_id = sm->plan_rx_id;
     sm->plan_loaded = true;
     emit(sm, SM_EVENT_PLAN_LOADED);
+  } else {
+    emit(sm, SM_EVENT_PLAN_REFUSED);
   }
   sm->plan_rx_total = 0;
   sm->plan_rx_mask = 0;
+  return loaded;
 }
 
 int sm_handle_packet(sm_t *sm, uint32_t now_ms, const uint8_t *buf,
                      size_t len) {
   int rc = nav_peek_type(buf, len);
+  bool link = false;
   if (rc >= 0) {
     switch (rc) {
     case NAV_MSG_COMMAND: {
       nav_command_t cmd;
       rc = nav_decode_command(buf, len, &cmd);
       if (rc >= 0) {
-        handle_command(sm, now_ms, &cmd);
+        link = handle_command(sm, now_ms, &cmd);
       }
       break;
     }
@@ -297,7 +332,7 @@ int sm_handle_packet(sm_t *sm, uint32_t now_ms, const uint8_t *buf,
       nav_detection_t det;
       rc = nav_decode_detection(buf, len, &det);
       if (rc >= 0) {
-        handle_detection(sm, now_ms, &det);
+        link = handle_detection(sm, now_ms, &det);
       }
       break;
     }
@@ -305,7 +340,7 @@ int sm_handle_packet(sm_t *sm, uint32_t now_ms, const uint8_t *buf,
       nav_waypoints_t wp;
       rc = nav_decode_waypoints(buf, len, &wp);
       if (rc >= 0) {
-        handle_waypoints(sm, &wp);
+        link = handle_waypoints(sm, &wp);
       }
       break;
     }
@@ -318,7 +353,9 @@ int sm_handle_packet(sm_t *sm, uint32_t now_ms, const uint8_t *buf,
     sm->rx_errors++;
     return rc;
   }
-  sm->last_uplink_ms = now_ms;
+  if (link) {
+    sm->last_uplink_ms = now_ms;
+  }
   return NAV_OK;
 }
 

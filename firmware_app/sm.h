@@ -14,7 +14,13 @@
  * Failsafes (times configurable):
  *  - no DETECTION for perception_timeout_ms while ready: hold position (the
  *    planner must not fly blind); it resumes with the next DETECTION.
- *  - no valid uplink packet at all for link_timeout_ms while airborne: land.
+ *  - no uplink from the mission master for link_timeout_ms while airborne:
+ *    land. Only what the master's mission consists of counts as link: an
+ *    accepted command or a resend of the last accepted one (the OCU's
+ *    keep-alive), a DETECTION of a newer frame than the last, a waypoint chunk
+ *    that is taken. A refused command, a refused or absurd plan, a stale
+ *    detection and a malformed packet do not: a stray sender cannot keep a
+ *    drone whose OCU died in the air.
  *  - the firmware's supervisor tumbled, crashed or locked while airborne
  *    (sm_set_checks): motors off, ground, SM_EVENT_CRASHED.
  * Pre-flight (sm_set_checks): a TAKEOFF is refused without a position source
@@ -70,7 +76,8 @@ typedef enum {
   SM_EVENT_PLAN_LOADED = 11,      /* all chunks of a plan arrived */
   SM_EVENT_PLAN_REFUSED = 12,     /* a plan too long, or sent while ready */
   SM_EVENT_PREFLIGHT_FAILED = 13, /* the estimator did not settle: no takeoff */
-  SM_EVENT_CRASHED = 14           /* supervisor fault in flight: motors off */
+  SM_EVENT_CRASHED = 14,          /* supervisor fault in flight: motors off */
+  SM_EVENT_PLAN_OUT_OF_AREA = 15  /* a waypoint beyond flight_area_m: refused */
 } sm_event_t;
 
 /* STATE.last_cmd_result */
@@ -118,6 +125,8 @@ typedef struct {
   uint32_t preflight_timeout_ms; /* longest wait for the estimator (3000) */
   uint32_t release_ms;        /* motors off this long after a flight ends,
                                  then the commander is given back (500) */
+  float flight_area_m;        /* waypoints within |x|, |y| <= this of the
+                                 takeoff point, m (50; 1 .. 1000) */
 } sm_config_t;
 
 typedef struct {
@@ -165,13 +174,14 @@ typedef struct {
   bool preflight;       /* takeoff accepted, waiting for the estimator */
   bool reset_sent;      /* the pre-flight estimator reset went out */
   bool crashed;         /* the last flight ended in a supervisor fault */
+  bool have_frame;      /* last_frame_seq is valid (this flight) */
   uint8_t checks;       /* SM_CHECK_* bits of the last sm_set_checks */
   uint8_t last_event;
   uint8_t last_cmd_result;
   uint16_t last_cmd_seq;
   uint16_t event_count;
   uint16_t rx_errors;
-  uint32_t last_uplink_ms;     /* any valid uplink packet */
+  uint32_t last_uplink_ms;     /* the master's last packet that counts as link */
   uint32_t last_detection_ms;  /* any valid DETECTION */
   uint32_t last_state_ms;      /* the last STATE heartbeat */
   uint32_t last_plan_ms;       /* the last PLAN telemetry */

@@ -181,6 +181,9 @@ class DelayLine:
 # The firmware's own app-channel queue holds 10; a simulator step may lag a
 # little more than the drone's task, so allow a few radio periods' worth.
 DEFAULT_PEER_QUEUE = 64
+#: A new sender becomes the client after the client was silent this long, s
+#: (the drone's link timeout: by then a drone whose OCU died is landing).
+CLIENT_TAKEOVER_S = 3.0
 
 # Datagrams kept in CrtpUdpPeer.datagrams_in for tests to inspect.
 _DATAGRAM_HISTORY = 1024
@@ -199,6 +202,8 @@ class PeerStats:
     lost_out: int = 0  # dropped by the downlink impairment
     dropped: int = 0  # app packets dropped because the receive queue was full
     no_client: int = 0  # sends attempted before any client had spoken
+    foreign: int = 0  # datagrams from another sender than the client, dropped
+    takeovers: int = 0  # a new client after the old one fell silent
     probes_answered: int = 0  # null packets answered (cflib's scan probe)
 
 
@@ -211,10 +216,14 @@ class _PeerConfig:
 class CrtpUdpPeer(asyncio.DatagramProtocol):
     """The drone end of cflib's ``udp://`` link, for tests and the simulator.
 
-    It listens on a UDP port, takes the client to be the sender of the latest
-    valid datagram (so a reconnecting client, with a new ephemeral port, is
-    followed), and hands app-channel payloads to ``on_app_packet`` or, without
-    a callback, to ``recv()``. Other CRTP ports are counted and ignored, except
+    It listens on a UDP port and, like a Crazyradio link, talks to one client:
+    the first sender of a valid datagram. Datagrams from anyone else are
+    counted and dropped, and the downlink goes to the client alone, so a
+    stray sender can neither starve the OCU of telemetry nor steer the drone.
+    A new sender becomes the client only once the client has been silent for
+    ``takeover_s`` (3 s, the drone's link timeout: a reconnecting OCU, with a
+    new ephemeral port). App-channel payloads go to ``on_app_packet`` or,
+    without a callback, to ``recv()``. Other CRTP ports are counted and ignored, except
     the null packet, which is answered with a null packet so that cflib's
     ``scan_interfaces()`` finds us. Garbage is counted, never raised.
     """
@@ -227,9 +236,14 @@ class CrtpUdpPeer(asyncio.DatagramProtocol):
         downlink: Impairment | None = None,
         queue_size: int = DEFAULT_PEER_QUEUE,
         answer_probes: bool = True,
+        takeover_s: float = CLIENT_TAKEOVER_S,
     ) -> None:
         if queue_size < 1:
             raise ValueError("queue_size must be >= 1")
+        if not takeover_s >= 0:
+            raise ValueError("takeover_s must be >= 0")
+        self._takeover_s = takeover_s
+        self._client_seen = 0.0  # loop time of the client's last valid datagram
         self._cfg = _PeerConfig(uplink or Impairment(), downlink or Impairment())
         self._on_app_packet = on_app_packet
         self._answer_probes = answer_probes
@@ -315,8 +329,17 @@ class CrtpUdpPeer(asyncio.DatagramProtocol):
             # become a flood of hex in the log.
             logger.debug("ignoring %d-byte datagram from %s: %s", len(data), addr, exc)
             return
+        now = asyncio.get_running_loop().time()
+        if self.client is not None and addr != self.client:
+            if now - self._client_seen < self._takeover_s:
+                self.stats.foreign += 1
+                return
+            self.stats.takeovers += 1
+            logger.info("new client %s after %.1f s of silence from %s", addr,
+                        now - self._client_seen, self.client)  # fmt: skip
         self.stats.received += 1
         self.client = addr
+        self._client_seen = now
         if packet.is_app_channel:
             assert self._up is not None
             if not self._up.push(packet.payload):

@@ -68,6 +68,7 @@ class Event(enum.IntEnum):
     PLAN_REFUSED = lib.SM_EVENT_PLAN_REFUSED
     PREFLIGHT_FAILED = lib.SM_EVENT_PREFLIGHT_FAILED
     CRASHED = lib.SM_EVENT_CRASHED
+    PLAN_OUT_OF_AREA = lib.SM_EVENT_PLAN_OUT_OF_AREA
 
 
 class CommandResult(enum.IntEnum):
@@ -212,6 +213,7 @@ class SmConfig:
     state_period_ms: int
     preflight_timeout_ms: int
     release_ms: int
+    flight_area_m: float  # m
 
     @classmethod
     def default(cls) -> SmConfig:

@@ -577,6 +577,65 @@ async def test_peer_counts_garbage_and_keeps_going() -> None:
         assert list(peer.datagrams_in) == [b"", b"\xde" + bytes(40), app_datagram(b"after garbage")]
 
 
+async def _drain(s: socket.socket) -> list[bytes]:
+    """Every datagram waiting on a client socket."""
+    await asyncio.sleep(0.1)
+    s.setblocking(False)
+    got = []
+    try:
+        while True:
+            got.append(s.recv(64))
+    except BlockingIOError:
+        return got
+    finally:
+        s.settimeout(RX_TIMEOUT_S)
+
+
+@pytest.mark.integration
+@pytest.mark.timeout(30)
+async def test_peer_talks_to_its_client_only_while_another_sender_floods() -> None:
+    # Like a Crazyradio link, one-to-one: a second sender on the UDP port
+    # neither steers the drone nor takes the OCU's telemetry away.
+    async with CrtpUdpPeer() as peer:
+        ocu, stray = _udp_client(peer.address), _udp_client(peer.address)
+        ocu_address = ocu.getsockname()
+        try:
+            ocu.send(app_datagram(b"master"))
+            assert await asyncio.wait_for(peer.recv(), RX_TIMEOUT_S) == b"master"
+            for i in range(200):
+                stray.send(app_datagram(b"stray %d" % i))
+            for i in range(20):
+                assert peer.send(b"pose %d" % i)
+            to_ocu, to_stray = await _drain(ocu), await _drain(stray)
+        finally:
+            ocu.close()
+            stray.close()
+        assert to_ocu == [app_datagram(b"pose %d" % i) for i in range(20)]
+        assert to_stray == []
+        assert peer.stats.foreign == 200 and peer.stats.app_received == 1
+        assert peer.client == ocu_address
+
+
+@pytest.mark.integration
+@pytest.mark.timeout(30)
+async def test_a_new_client_takes_over_once_the_old_one_fell_silent() -> None:
+    async with CrtpUdpPeer(takeover_s=0.3) as peer:
+        old, new = _udp_client(peer.address), _udp_client(peer.address)
+        try:
+            old.send(app_datagram(b"old"))
+            await asyncio.wait_for(peer.recv(), RX_TIMEOUT_S)
+            new.send(app_datagram(b"too early"))
+            await asyncio.sleep(0.4)
+            new.send(app_datagram(b"new"))
+            assert await asyncio.wait_for(peer.recv(), RX_TIMEOUT_S) == b"new"
+            assert peer.send(b"to the new one")
+            assert await _drain(new) == [app_datagram(b"to the new one")]
+        finally:
+            old.close()
+            new.close()
+        assert peer.stats.takeovers == 1 and peer.stats.foreign == 1
+
+
 @pytest.mark.integration
 @pytest.mark.timeout(30)
 async def test_peer_cannot_send_before_a_client_speaks() -> None:

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import itertools
 import math
+from collections.abc import Callable
 
 import pytest
 from hypothesis import given, settings
@@ -23,7 +24,14 @@ from ocu.firmware import (
     StateFlag,
     StateMachine,
 )
-from ocu.protocol import Command, CommandKind, Detection, ObstacleClass, waypoint_chunks
+from ocu.protocol import (
+    Command,
+    CommandKind,
+    Detection,
+    ObstacleClass,
+    Waypoints,
+    waypoint_chunks,
+)
 from ocu.protocol import State as StateMsg
 
 pytestmark = pytest.mark.unit
@@ -650,3 +658,69 @@ def test_state_says_whether_a_takeoff_would_pass_the_checks():
     d.sm.set_checks(Check.POSITIONING | Check.SUPERVISOR)  # settling comes later
     assert d.tick().send_state
     assert StateFlag.CAN_TAKE_OFF in StateFlag(d.state_msg().flags)
+
+
+# -- what counts as link (issue: a stray sender kept a drone with a dead OCU aloft)
+
+
+def _silence_from_the_master(d: Drone, stray: Callable[[Drone], object], seconds: float) -> None:
+    """The OCU died: for `seconds` only `stray` speaks, once a second."""
+    t_end = d.now + int(seconds * 1000)
+    next_stray = d.now
+    while d.now < t_end and d.sm.state != State.STOPPING:
+        if d.now >= next_stray:
+            stray(d)
+            next_stray += 1000
+        d.tick()
+
+
+@pytest.mark.parametrize(
+    "stray",
+    [
+        pytest.param(lambda d: d.command(CommandKind.TAKEOFF), id="refused-takeoff"),
+        pytest.param(lambda d: d.command(CommandKind.START, seq=d.seq), id="refused-resend"),
+        pytest.param(
+            lambda d: d.send(
+                Waypoints(plan_id=9, total=1, first=0, points=((1e30, 0.0),)).serialize()
+            ),
+            id="absurd-plan",
+        ),
+        pytest.param(lambda d: d.send(b"\x01\x02garbage"), id="malformed"),
+        pytest.param(lambda d: d.detect_none(frame=1), id="stale-detection"),
+    ],
+)
+def test_packets_that_are_not_the_masters_mission_do_not_keep_the_link(stray):
+    d = hovering_drone()
+    d.detect_none(frame=5)  # the OCU's last detection before it died
+    assert d.command(CommandKind.START) == 0  # refused: no plan (the resend stray)
+    _silence_from_the_master(d, stray, 3.5)
+    assert d.sm.state == State.STOPPING
+    assert d.sm.last_event == Event.LINK_LOST
+
+
+def test_the_masters_keepalive_and_new_frames_keep_the_link():
+    d = hovering_drone()
+    seq = d.seq  # the accepted TAKEOFF, resent as the OCU's keep-alive does
+    frame = 0
+
+    def master(d: Drone) -> None:
+        nonlocal frame
+        frame += 1
+        d.command(CommandKind.TAKEOFF, seq=seq)
+        d.detect_none(frame=frame)
+
+    _silence_from_the_master(d, master, 6.0)
+    assert d.sm.state == State.HOVERING
+
+
+def test_a_plan_beyond_the_flight_area_is_refused_with_its_own_event():
+    d = Drone()
+    area = SmConfig.default().flight_area_m
+    for x in (area + 1.0, 1e30, 3.4e38, -area - 0.5):
+        before = d.sm.snapshot()
+        d.send(Waypoints(plan_id=2, total=1, first=0, points=((x, 0.0),)).serialize())
+        assert d.sm.last_event == Event.PLAN_OUT_OF_AREA
+        assert d.state_msg().waypoint_count == 0
+        assert len(d.sm.snapshot()) == len(before)
+    d.upload([(area, -area)])  # the edge is inside
+    assert d.sm.last_event == Event.PLAN_LOADED
