@@ -100,6 +100,10 @@ JPEG_OVERHEAD_LIMIT = 4096
 #: image header: random bytes pass one routing/length check with odds of about 1e-5,
 #: three in a chain essentially never.
 RESYNC_CHAIN_PACKETS = 3
+#: Bytes of a cut-off image-header packet (length, routing and magic: 40 bits) that
+#: count as a real header when the stream ends before the rest: random data shows them
+#: with odds of about 1e-12, so a frame is dropped for them, not delivered.
+HEADER_EVIDENCE = 5
 
 
 def max_jpeg_size(width: int, height: int, depth: int) -> int:
@@ -201,6 +205,67 @@ IMAGE_ROUTE0 = _route_byte0(CPXTarget.WIFI_HOST, CPXTarget.GAP8, True)  # 0x63
 IMAGE_ROUTE1 = _route_byte1(CPXFunction.APP, CPX_VERSION)  # 0x05
 #: Routing byte 0 with lastPacket masked off: the flag does not matter for images.
 _IMAGE_ROUTE0_NOLAST = IMAGE_ROUTE0 & ~0x40
+#: The first bytes of every image-header packet (routing byte 0 compared without
+#: lastPacket); searched for inside frame chunks.
+_HEADER_START = bytes((IMAGE_HEADER_PACKET_LENGTH, 0, IMAGE_ROUTE0, IMAGE_ROUTE1, 0xBC))
+#: Bytes 3-4 of an image-header packet (``05 BC``): rare in any data, so a cheap
+#: bytes.find() on them finds every candidate inside a chunk.
+_HEADER_ANCHOR = _HEADER_START[3:5]
+_HEADER_WIRE_SIZE = LENGTH_PREFIX_SIZE + IMAGE_HEADER_PACKET_LENGTH  # 15
+
+
+def _header_prefix_matches(buf: bytearray, i: int, n: int) -> bool:
+    """The bytes from ``i`` (up to ``n``, at most 5) begin an image-header packet."""
+    for k in range(min(n - i, len(_HEADER_START))):
+        b = buf[i + k] & ~0x40 if k == 2 else buf[i + k]
+        if b != (_IMAGE_ROUTE0_NOLAST if k == 2 else _HEADER_START[k]):
+            return False
+    return True
+
+
+def _is_header_at(buf: bytearray, i: int) -> bool:
+    """A whole, plausible image-header packet starts at ``i`` (15 bytes available)."""
+    return _header_prefix_matches(buf, i, i + 5) and (
+        ImageHeader.parse(buf[i + 4 : i + _HEADER_WIRE_SIZE]) is not None
+    )
+
+
+def _embedded_header(buf: bytearray, lo: int, hi: int) -> int:
+    """First offset in ``[lo, hi)`` where a whole image-header packet lies inside
+    ``buf[lo:hi]``, or -1. Such a chunk swallowed the next frame's header: its length
+    field pointed past bytes that were lost, so it is not image data."""
+    j = lo + 3
+    stop = hi - _HEADER_WIRE_SIZE + 3  # anchor offset of the last candidate that fits
+    while j <= stop:
+        j = buf.find(_HEADER_ANCHOR, j, stop + 2)
+        if j < 0:
+            return -1
+        if _is_header_at(buf, j - 3):
+            return j - 3
+        j += 1
+    return -1
+
+
+def _straddling_header(buf: bytearray, lo: int, end: int, n: int, eof: bool) -> int | None:
+    """An image-header packet that starts in a frame's last chunk (``[lo, end)``) and
+    runs past its end: the chunk was cut short and swallowed the header's first bytes.
+
+    Returns its offset, -1 if there is none, or None while the bytes up to ``n`` are a
+    prefix of one and cannot tell (at most 14 more bytes decide). At the end of the
+    stream a prefix of :data:`HEADER_EVIDENCE` bytes counts as a header.
+    """
+    for i in range(max(lo, end - _HEADER_WIRE_SIZE + 1), end):
+        if not _header_prefix_matches(buf, i, n):
+            continue
+        if n - i >= _HEADER_WIRE_SIZE:
+            if _is_header_at(buf, i):
+                return i
+            continue
+        if not eof:
+            return None
+        if n - i >= HEADER_EVIDENCE:
+            return i
+    return -1
 
 
 # --------------------------------------------------------------------------- packets
@@ -500,7 +565,9 @@ class CPXStats:
     frames: int = 0  #: frames delivered
     frames_dropped_corrupt: int = 0  #: headers whose frame was corrupt or unconfirmed
     frames_dropped_truncated: int = 0  #: frames cut by the end of the stream
-    frames_suspect: int = 0  #: delivered unconfirmed, then the next header was bad
+    #: delivered unconfirmed (confirm_frames=False), then shown to have swallowed the
+    #: start of a real packet
+    frames_suspect: int = 0
     resyncs: int = 0  #: times packet sync was lost and searched for again
     garbage_bytes: int = 0  #: bytes skipped while out of sync (re-scanned ones again)
     invalid_headers: int = 0  #: length/routing checks failed at a packet boundary
@@ -531,17 +598,55 @@ class _Assembly:
     filled: int = 0
 
 
+@dataclass(slots=True)
+class _Tail:
+    """A complete frame whose end is not proven yet. Its last packet spans
+    ``[start, end)`` in stream offsets (bytes fed since the start)."""
+
+    frame: Frame
+    start: int
+    end: int
+    released: bool = False  #: already delivered (confirm_frames=False)
+    checked: bool = False  #: the straddling-header check is done
+
+
 class CPXParser:
     """Incremental CPX-over-TCP parser: bytes in, :data:`Event` objects out.
 
-    ``confirm_frames`` (default True) holds a completed frame until the 4 bytes after it
-    (the next packet's length and routing) pass the header checks, or the stream ends
-    cleanly right after it. Without that, bytes inserted into or lost from the final
-    chunk would go unnoticed and a corrupt frame would be delivered. The price: on the
-    stock streamer the next packet is the next frame's header, one capture (~60 ms)
-    later; ``Frame.arrival`` still records when the last byte came. With
-    ``confirm_frames=False`` frames are released at once and such late-detected damage
-    is counted in ``stats.frames_suspect``.
+    A frame is complete when chunks adding up to exactly its header's ``size`` have
+    arrived. Nothing on the wire marks its end (``lastPacket`` is always 1), so a
+    complete frame is still in doubt in one way: its last chunk may have been cut
+    short, its length field then swallowing the first bytes of whatever came next.
+    What is checked, for both settings of ``confirm_frames``:
+
+    - a chunk that holds a whole image-header packet swallowed the next frame's header:
+      the frame is dropped and parsing resumes at that header;
+    - a frame whose last chunk ends with a prefix of an image-header packet (on random
+      data 1 frame in ~256 ends with ``0D``) is held until at most 14 more bytes
+      decide; a real header there drops the frame and parsing resumes at it.
+
+    ``confirm_frames=True`` (the default) also waits for what follows the frame and
+    releases it as soon as one of these holds:
+
+    - the next 4 bytes are a plausible packet header (on the stock streamer, the next
+      frame's header one capture, ~60 ms, later; ``Frame.arrival`` is still when the
+      last byte came);
+    - the stream ends right after it;
+    - the next bytes are garbage and the resynchronisation rules out every offset
+      inside the frame's last chunk as the start of a packet (the garbage lies after
+      the frame, which is intact). If instead it finds a packet starting inside that
+      chunk (a header, or a chain of plausible packets), the chunk was cut short and
+      the frame is dropped. At the end of the stream, a candidate cut off by the end
+      counts only if it shows :data:`HEADER_EVIDENCE` bytes of an image header.
+
+    ``confirm_frames=False`` releases a frame as soon as the checks above allow and
+    counts in ``stats.frames_suspect`` a released frame that the later look proves
+    damaged (e.g. a cut last chunk followed by a packet other than a frame header).
+
+    Not detectable by any setting, because the image protocol has no checksum: bytes
+    inserted inside a frame's last chunk, or a last chunk cut short and followed by
+    garbage, read exactly like an intact frame (with other last bytes) followed by
+    garbage; such a frame is delivered.
 
     Packets that are not the image stream (anything but GAP8 -> WIFI_HOST APP) come out
     as :class:`PacketReceived`. The ESP32 legitimately interleaves them with image
@@ -566,14 +671,16 @@ class CPXParser:
         # it: a bogus but plausible header may have swallowed real packets) followed by
         # unparsed bytes from offset _resume on.
         self._buf = bytearray()
+        self._base = 0  # stream offset of _buf[0]
         self._resume = 0
         self._last_start = -1  # offset of the last accepted packet in _buf, -1: none
         # When the first byte at _resume arrived (an incomplete packet started then).
         self._resume_time = 0.0
         self._events: deque[Event] = deque()
         self._assembly: _Assembly | None = None
-        self._pending: Frame | None = None  # complete, awaiting confirmation
-        self._unconfirmed_released = False  # immediate mode: last frame not yet confirmed
+        self._tail: _Tail | None = None  # complete, its end not proven yet
+        # Set by _complete() for _process(), which knows where the last chunk lies.
+        self._completed: Frame | None = None
         self._synced = True  # a stream starts on a packet boundary
         self._next_seq = 0
         self._eof = False
@@ -593,24 +700,40 @@ class CPXParser:
         self._process(now, new_start)
 
     def receive_eof(self) -> None:
-        """The peer closed the stream. Drops a cut frame; releases a complete one only if
-        nothing follows it (trailing bytes mean its end may be corrupt)."""
+        """The peer closed the stream. Drops a cut frame; settles a complete one that
+        waits for its end (see the class docstring)."""
         if self._eof:
             return
         self._eof = True
-        unparsed = len(self._buf) - self._resume
-        clean = unparsed == 0 and self._synced
-        if self._pending is not None:
-            if clean:
-                self._release_pending()
+        buf = self._buf
+        n = len(buf)
+        unparsed = n - self._resume
+        tail = self._tail
+        if tail is not None:
+            end = tail.end - self._base
+            if not tail.checked:
+                hit = _straddling_header(buf, tail.start - self._base + 4, end, n, eof=True)
+                tail.checked = True
+                if hit >= 0:
+                    self._tail_damaged()
+                elif not self.confirm_frames:
+                    self._release_tail()
+        if self._tail is not None:
+            if self._synced and unparsed == 0:
+                self._tail_intact()
             else:
-                self._drop_pending()
+                # Look into the last chunk as a resync would; nothing waits for more data.
+                start = self._tail.start - self._base + 1 if self._synced else self._resume
+                with memoryview(buf) as mv:
+                    found = self._scan(mv, start, n, eof=True)
+                self._settle_tail(found, found if found >= 0 else n)
         if self._assembly is not None:
             self._drop_assembly(DropReason.TRUNCATED)
         if unparsed and self._synced:
             # An incomplete packet at the end is lost bytes, not a resync.
             self.stats.garbage_bytes += unparsed
-        self._buf.clear()
+        self._base += n
+        buf.clear()
         self._resume = 0
         self._last_start = -1
         self._events.append(EndOfStream())
@@ -632,8 +755,8 @@ class CPXParser:
 
     @property
     def in_frame(self) -> bool:
-        """A frame is being assembled (or waits for confirmation)."""
-        return self._assembly is not None or self._pending is not None
+        """A frame is being assembled (or waits, undelivered, for its end's proof)."""
+        return self._assembly is not None or (self._tail is not None and not self._tail.released)
 
     # ---------------------------------------------------------------- internals
 
@@ -645,8 +768,24 @@ class CPXParser:
         mv = memoryview(buf)
         try:
             while True:
+                tail = self._tail
+                if tail is not None and not tail.checked:
+                    hit = _straddling_header(
+                        buf, tail.start - self._base + 4, tail.end - self._base, n, eof=False
+                    )
+                    if hit is None:
+                        break  # a few more bytes decide
+                    tail.checked = True
+                    if hit >= 0:
+                        self._tail_damaged()
+                        pos, last = hit, -1
+                        continue
+                    if not self.confirm_frames:
+                        self._release_tail()
                 if not self._synced:
                     found = self._scan(mv, pos, n)
+                    if self._tail is not None:
+                        self._settle_tail(found, found if found >= 0 else -found - 1)
                     if found < 0:
                         # Keep the last 3 bytes (a header needs 4) or a candidate that
                         # waits for more data; -found-1 is where to keep from.
@@ -669,6 +808,7 @@ class CPXParser:
                     self._lose_sync()
                     # The previous packet may itself have been garbage that happened to
                     # look plausible and swallowed real headers: search from inside it.
+                    # (With a complete frame waiting, that is its last chunk.)
                     if last >= 0:
                         pos = last + 1
                     else:
@@ -676,12 +816,24 @@ class CPXParser:
                         self.stats.garbage_bytes += 1
                     last = -1
                     continue
-                if self._pending is not None:
-                    self._release_pending()
-                self._unconfirmed_released = False
+                if self._tail is not None:
+                    self._tail_intact()  # a plausible packet follows the frame
                 end = pos + LENGTH_PREFIX_SIZE + length
                 if end > n:
                     break
+                if (
+                    self._assembly is not None
+                    and (r0 & ~0x40) == _IMAGE_ROUTE0_NOLAST
+                    and r1 == IMAGE_ROUTE1
+                ):
+                    hit = _embedded_header(buf, pos + 4, end)
+                    if hit >= 0:
+                        # This chunk swallowed the next frame's header: its length field
+                        # belongs to a chunk cut short. Resume at that header.
+                        self._drop_assembly(DropReason.CORRUPT)
+                        self.stats.garbage_bytes += hit - pos
+                        pos, last = hit, -1
+                        continue
                 started = now if pos >= new_start else self._resume_time
                 if not self._handle_packet(mv, pos + 4, end, r0, r1, now, started):
                     self._lose_sync()
@@ -689,6 +841,9 @@ class CPXParser:
                     self.stats.garbage_bytes += 1
                     last = -1
                     continue
+                if self._completed is not None:
+                    self._tail = _Tail(self._completed, self._base + pos, self._base + end)
+                    self._completed = None
                 last = pos
                 pos = end
         finally:
@@ -698,12 +853,14 @@ class CPXParser:
         keep_from = min(pos, last) if last >= 0 else pos
         if keep_from:
             del buf[:keep_from]
+            self._base += keep_from
         self._resume = pos - keep_from
         self._last_start = last - keep_from if last >= 0 else -1
 
-    def _scan(self, mv: memoryview, start: int, n: int) -> int:
+    def _scan(self, mv: memoryview, start: int, n: int, eof: bool = False) -> int:
         """First offset >= start where packet sync can be resumed, or ``-(keep+1)`` where
-        ``keep`` is the offset from which bytes must be kept for more data.
+        ``keep`` is the offset from which bytes must be kept for more data (at the end
+        of the stream, ``eof``, nothing waits: the result is an offset or -(n-2)).
 
         Vectorised: numpy marks every offset whose 4 bytes pass the length and routing
         checks; only those few candidates are examined in Python.
@@ -720,7 +877,7 @@ class CPXParser:
         buf = self._buf
         for c in candidates.tolist():
             i = start + c
-            verdict = self._confirm_candidate(buf, i, n)
+            verdict = self._confirm_candidate(buf, i, n, eof)
             if verdict is True:
                 return i
             if verdict is None:
@@ -728,8 +885,9 @@ class CPXParser:
         return -(max(start, n - 3) + 1)
 
     @staticmethod
-    def _confirm_candidate(buf: bytearray, i: int, n: int) -> bool | None:
-        """True: resume here. False: not here. None: cannot tell yet (need more data)."""
+    def _confirm_candidate(buf: bytearray, i: int, n: int, eof: bool = False) -> bool | None:
+        """True: resume here. False: not here. None: cannot tell yet (need more data;
+        never at the end of the stream, ``eof``)."""
         length = buf[i] | (buf[i + 1] << 8)
         if (
             length == IMAGE_HEADER_PACKET_LENGTH
@@ -739,14 +897,15 @@ class CPXParser:
         ):
             # Looks like an image header: all 11 fields decide.
             if n - i < LENGTH_PREFIX_SIZE + length:
-                return None
+                return n - i >= HEADER_EVIDENCE if eof else None
             return ImageHeader.parse(buf[i + 4 : i + 15]) is not None
         # Any other packet: demand a chain of plausible headers behind it.
         j = i
         for _ in range(RESYNC_CHAIN_PACKETS - 1):
             j += LENGTH_PREFIX_SIZE + (buf[j] | (buf[j + 1] << 8))
             if n - j < 4:
-                return None
+                # At the end of the stream a chain running off it is no evidence.
+                return False if eof else None
             nxt = buf[j] | (buf[j + 1] << 8)
             if not (
                 MIN_PACKET_LENGTH <= nxt <= MAX_PACKET_LENGTH
@@ -756,15 +915,23 @@ class CPXParser:
         return True
 
     def _lose_sync(self) -> None:
+        # A complete frame waiting for its end is not dropped here: the resync decides
+        # whether the lost sync is garbage after it or a cut in its last chunk.
         self._synced = False
         self.stats.resyncs += 1
-        if self._pending is not None:
-            self._drop_pending()
-        if self._unconfirmed_released:
-            self.stats.frames_suspect += 1
-            self._unconfirmed_released = False
         if self._assembly is not None:
             self._drop_assembly(DropReason.CORRUPT)
+
+    def _settle_tail(self, found: int, open_from: int) -> None:
+        """After a resync scan: ``found`` is where sync resumes (-1 or less: not yet),
+        ``open_from`` the first offset not yet ruled out as a packet start."""
+        tail = self._tail
+        assert tail is not None
+        end = tail.end - self._base
+        if 0 <= found < end:
+            self._tail_damaged()  # a real packet starts inside its last chunk
+        elif open_from >= end:
+            self._tail_intact()  # nothing starts inside it: the garbage came after it
 
     def _handle_packet(
         self, mv: memoryview, start: int, end: int, r0: int, r1: int, now: float, started: float
@@ -815,7 +982,7 @@ class CPXParser:
         assert asm is not None
         self._assembly = None
         h = asm.header
-        frame = Frame(
+        self._completed = Frame(
             width=h.width,
             height=h.height,
             depth=h.depth,
@@ -826,26 +993,32 @@ class CPXParser:
             first_byte_time=asm.first_byte_time,
             bayer=self.bayer,
         )
-        if self.confirm_frames:
-            self._pending = frame
-        else:
-            self.stats.frames += 1
-            self._unconfirmed_released = True
-            self._events.append(FrameReceived(frame))
 
-    def _release_pending(self) -> None:
-        frame = self._pending
-        assert frame is not None
-        self._pending = None
+    def _release_tail(self) -> None:
+        """Deliver the waiting frame now (its end may still prove damaged)."""
+        tail = self._tail
+        assert tail is not None and not tail.released
+        tail.released = True
         self.stats.frames += 1
-        self._events.append(FrameReceived(frame))
+        self._events.append(FrameReceived(tail.frame))
 
-    def _drop_pending(self) -> None:
-        frame = self._pending
-        assert frame is not None
-        self._pending = None
-        self.stats.frames_dropped_corrupt += 1
-        self._events.append(FrameDropped(frame.seq, DropReason.CORRUPT))
+    def _tail_intact(self) -> None:
+        tail = self._tail
+        assert tail is not None
+        self._tail = None
+        if not tail.released:
+            self.stats.frames += 1
+            self._events.append(FrameReceived(tail.frame))
+
+    def _tail_damaged(self) -> None:
+        tail = self._tail
+        assert tail is not None
+        self._tail = None
+        if tail.released:
+            self.stats.frames_suspect += 1
+        else:
+            self.stats.frames_dropped_corrupt += 1
+            self._events.append(FrameDropped(tail.frame.seq, DropReason.CORRUPT))
 
     def _drop_assembly(self, reason: DropReason) -> None:
         asm = self._assembly
