@@ -3,11 +3,20 @@
 from __future__ import annotations
 
 import argparse
+import asyncio
+import logging
+import math
+import signal
 import sys
 import textwrap
+from collections.abc import Coroutine
 from pathlib import Path
+from typing import Any, TypeVar
 
 from ocu import __version__
+
+log = logging.getLogger("ocu.cli")
+T = TypeVar("T")
 
 #: Where the shipped detector lives (issue: the learned model is the default).
 DEFAULT_MODEL = Path(__file__).resolve().parent / "models" / "detector.onnx"
@@ -24,8 +33,143 @@ DEMO_MARGIN_PX = 40.0
 DEMO_SCENARIO = "slalom"
 
 
+# -- stopping on a signal ----------------------------------------------------------------
+
+#: The signals that stop a command the way Ctrl-C does: a service manager, a
+#: container runtime or `kill` sends SIGTERM, and it must land the drone too.
+STOP_SIGNALS: dict[int, str] = {signal.SIGINT: "Ctrl-C", signal.SIGTERM: "SIGTERM"}
+
+
+def stop_reason(signum: int) -> str:
+    """What a stop by signum is logged as (the mission's abort reason)."""
+    return f"operator stop ({STOP_SIGNALS.get(signum) or signal.Signals(signum).name})"
+
+
+class OperatorStop(Exception):
+    """The command was stopped by SIGINT or SIGTERM after it cleaned up."""
+
+    def __init__(self, signum: int) -> None:
+        super().__init__(stop_reason(signum))
+        self.signum = signum
+
+    @property
+    def exit_status(self) -> int:
+        """128 + the signal's number, as a shell reports a process a signal ended."""
+        return 128 + self.signum
+
+
+async def _stoppable(coro: Coroutine[Any, Any, T]) -> T:
+    loop = asyncio.get_running_loop()
+    task = loop.create_task(coro)
+    stopped: list[int] = []
+
+    def stop(signum: int) -> None:
+        if stopped:  # the first stop is still unwinding (a drone landing): let it
+            log.warning("%s: already stopping", stop_reason(signum))
+            return
+        stopped.append(signum)
+        log.warning("%s: stopping", stop_reason(signum))
+        # The message travels with the CancelledError: a mission aborted by it
+        # says "operator stop (...)" instead of "CancelledError".
+        task.cancel(stop_reason(signum))
+
+    installed = []
+    for signum in STOP_SIGNALS:
+        try:
+            loop.add_signal_handler(signum, stop, signum)
+        except (NotImplementedError, RuntimeError, ValueError):  # no signals here (Windows,
+            continue  # a thread): Ctrl-C stays a KeyboardInterrupt
+        installed.append(signum)
+    try:
+        result = await task
+    except asyncio.CancelledError:
+        if stopped:
+            raise OperatorStop(stopped[0]) from None
+        raise
+    finally:
+        for signum in installed:
+            loop.remove_signal_handler(signum)
+    if stopped:
+        raise OperatorStop(stopped[0])
+    return result
+
+
+def run_stoppable(coro: Coroutine[Any, Any, T]) -> T:
+    """asyncio.run(coro), where SIGINT and SIGTERM cancel coro (with the stop's
+    reason as the cancellation message) and, once it has unwound, raise
+    OperatorStop."""
+    return asyncio.run(_stoppable(coro))
+
+
+def one_line(exc: BaseException) -> str:
+    """An exception's text on one line (cflib's can span several)."""
+    return " ".join(str(exc).split()) or type(exc).__name__
+
+
+# -- argument types: refuse a bad value before anything runs --------------------------------
+
+
+def _finite(text: str) -> float:
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r} is not a number") from None
+    if not math.isfinite(value):
+        raise argparse.ArgumentTypeError(f"{text!r} is not a finite number")
+    return value
+
+
+def positive_float(text: str) -> float:
+    value = _finite(text)
+    if value <= 0:
+        raise argparse.ArgumentTypeError(f"{text!r} is not a positive number")
+    return value
+
+
+def nonnegative_float(text: str) -> float:
+    value = _finite(text)
+    if value < 0:
+        raise argparse.ArgumentTypeError(f"{text!r} is negative")
+    return value
+
+
+def positive_int(text: str) -> int:
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r} is not a whole number") from None
+    if value <= 0:
+        raise argparse.ArgumentTypeError(f"{text!r} is not a positive whole number")
+    return value
+
+
+def port_number(text: str) -> int:
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r} is not a port number") from None
+    if not 1 <= value <= 65535:
+        raise argparse.ArgumentTypeError(f"{text!r} is not a port in 1..65535")
+    return value
+
+
+def _height(text: str) -> float:
+    """argparse type of fly's --height: 0 (the drone's own) or a takeoff height
+    that the C's sm_config_check accepts (the bound is the C's, not a copy)."""
+    from ocu.firmware import SmConfig
+
+    try:
+        value = float(text)
+        if value != 0:
+            SmConfig.default().replace(takeoff_height=value).to_c()
+    except ValueError:
+        raise argparse.ArgumentTypeError(
+            f"{text!r} is not a takeoff height the drone accepts (m, or 0 for the drone's own)"
+        ) from None
+    return value
+
+
 def _setup_logging(verbose: bool, quiet: bool = False) -> None:
-    import logging
 
     level = logging.DEBUG if verbose else (logging.WARNING if quiet else logging.INFO)
     logging.basicConfig(level=level, format="%(asctime)s %(levelname)-7s %(name)s: %(message)s")
@@ -91,8 +235,8 @@ def _add_firmware_options(p: argparse.ArgumentParser) -> None:
 
 
 def _cmd_demo(args: argparse.Namespace) -> int:
-    import asyncio
 
+    from ocu.detector import DetectorError
     from ocu.sim.demo import run_demo
     from ocu.sim.fil.build import BuildError
     from ocu.sim.world import load_scenario
@@ -102,7 +246,7 @@ def _cmd_demo(args: argparse.Namespace) -> int:
         scenario = load_scenario(args.scenario)
         detector = _detector(args.detector)
         firmware = _firmware(args, "demo")
-    except (OSError, ValueError) as exc:
+    except (OSError, ValueError, DetectorError) as exc:
         print(f"nanonav demo: {exc}")
         return 2
     except BuildError as exc:
@@ -137,7 +281,6 @@ def _cmd_demo(args: argparse.Namespace) -> int:
 
 
 def _cmd_sim(args: argparse.Namespace) -> int:
-    import asyncio
 
     from ocu.crtp_udp import Impairment
     from ocu.sim.fil.build import BuildError
@@ -210,6 +353,7 @@ def _cmd_sim(args: argparse.Namespace) -> int:
 def _cmd_experiment(args: argparse.Namespace) -> int:
     from tqdm import tqdm
 
+    from ocu.detector import DetectorError
     from ocu.sim import experiment as ex
     from ocu.sim.lockstep import RunConfig
     from ocu.sim.oracle import OracleErrors
@@ -220,7 +364,7 @@ def _cmd_experiment(args: argparse.Namespace) -> int:
         return 2
     try:
         detector = _detector(args.detector)
-    except (OSError, ValueError) as exc:
+    except (OSError, ValueError, DetectorError) as exc:
         print(f"nanonav experiment: {exc}")
         return 2
     errors = OracleErrors(box_noise_px=args.oracle_noise, miss_rate=args.oracle_miss)
@@ -277,13 +421,19 @@ def _cmd_dataset(args: argparse.Namespace) -> int:
 
 
 def _cmd_fly(args: argparse.Namespace) -> int:
-    import asyncio
-    import logging
-
     from ocu.detector import DetectorError, OnnxDetector
     from ocu.mission import MissionTimeouts
-    from ocu.server import DroneSpec, fly, parse_host_port, parse_waypoints
-    from ocu.telemetry import RunLog, format_summary
+    from ocu.protocol import waypoint_chunks
+    from ocu.radio import LinkError
+    from ocu.server import (
+        DroneSpec,
+        FlightError,
+        check_radio_uri,
+        fly,
+        parse_host_port,
+        parse_waypoints,
+    )
+    from ocu.telemetry import EventKind, RunLog, format_summary
 
     logging.basicConfig(
         level=logging.DEBUG if args.verbose else logging.INFO,
@@ -295,9 +445,10 @@ def _cmd_fly(args: argparse.Namespace) -> int:
         print(f"nanonav fly: {len(decks)} --deck for {len(radios)} --radio: give them in pairs")
         return 2
     try:
-        waypoints = parse_waypoints(args.waypoints)
+        waypoints = parse_waypoints(args.waypoints, args.area)
+        waypoint_chunks(1, waypoints)  # a plan the protocol cannot carry fails here
         specs = [
-            DroneSpec(*parse_host_port(d), radio=r, bayer=args.bayer)
+            DroneSpec(*parse_host_port(d), radio=check_radio_uri(r), bayer=args.bayer)
             for d, r in zip(decks, radios, strict=True)
         ]
     except ValueError as exc:
@@ -309,17 +460,35 @@ def _cmd_fly(args: argparse.Namespace) -> int:
         print(f"nanonav fly: {exc}")
         return 2
     timeouts = MissionTimeouts(flight=args.flight_timeout)
-    with RunLog.create(args.runs, "fly") as runlog:
+    try:
+        runlog = RunLog.create(args.runs, "fly")
+    except OSError as exc:
+        print(f"nanonav fly: cannot make a run folder under --runs {args.runs}: {exc.strerror}")
+        return 2
+    with runlog:
         print(f"run folder: {runlog.folder}")
         try:
-            report = asyncio.run(
+            report = run_stoppable(
                 fly(
-                    specs, detector, waypoints, height=args.height, runlog=runlog, timeouts=timeouts
+                    specs,
+                    detector,
+                    waypoints,
+                    height=args.height,
+                    runlog=runlog,
+                    timeouts=timeouts,
+                    deck_timeout=args.deck_timeout,
                 )
             )
-        except KeyboardInterrupt:
+        except OperatorStop as stop:
+            runlog.event(EventKind.EVENT, str(stop))
+            print(f"nanonav fly: {stop}: the drones were told to land")
+            return stop.exit_status
+        except KeyboardInterrupt:  # before the signal handlers were in place
             print("interrupted: the drones were told to land")
             return 130
+        except (LinkError, FlightError) as exc:
+            print(f"nanonav fly: {one_line(exc)}")
+            return 1
         print(format_summary(runlog.summary()))
     for i, run in enumerate(report.drones):
         result = run.result
@@ -332,6 +501,7 @@ def _cmd_fly(args: argparse.Namespace) -> int:
 
 def build_parser() -> argparse.ArgumentParser:
     from ocu.firmware import PlannerConfig
+    from ocu.server import DEFAULT_DECK_TIMEOUT_S, DEFAULT_FLIGHT_AREA_M
 
     # The paper's box inflation: the C's own default, not a copy of it.
     paper_margin_px = PlannerConfig.default().margin_px
@@ -424,7 +594,7 @@ def build_parser() -> argparse.ArgumentParser:
         ),
     )
     exp.add_argument("name", choices=["paper"], help="the experiment")
-    exp.add_argument("--runs", type=int, default=5, help="runs per cell (5)")
+    exp.add_argument("--runs", type=positive_int, default=5, help="runs per cell (5)")
     exp.add_argument("--format", choices=["raw", "jpeg"], default="raw", help="link timing")
     exp.add_argument(
         "--detector",
@@ -515,13 +685,31 @@ def build_parser() -> argparse.ArgumentParser:
         help="the plan, 'x,y; x,y' in metres from the take-off point, x forward (default '4,0')",
     )
     fly.add_argument(
-        "--height", type=float, default=0.0, help="flight height in m (default: the drone's, 0.3)"
+        "--area",
+        type=positive_float,
+        default=DEFAULT_FLIGHT_AREA_M,
+        metavar="HALF_EXTENT_M",
+        help="refuse waypoints farther than this from the take-off point in x or y, m "
+        f"(default {DEFAULT_FLIGHT_AREA_M:g}, the drone's own flight area)",
+    )
+    fly.add_argument(
+        "--height",
+        type=_height,
+        default=0.0,
+        help="flight height in m (default 0: the drone's own, 0.3)",
     )
     fly.add_argument(
         "--flight-timeout",
-        type=float,
+        type=positive_float,
         default=120.0,
         help="seconds from start to the final waypoint before landing anyway (120)",
+    )
+    fly.add_argument(
+        "--deck-timeout",
+        type=positive_float,
+        default=DEFAULT_DECK_TIMEOUT_S,
+        help="seconds for each deck's frames to come and detections to go out before the "
+        f"flight is given up; no drone takes off blind ({DEFAULT_DECK_TIMEOUT_S:g})",
     )
     fly.add_argument("--bayer", action="store_true", help="the camera is the colour module")
     fly.add_argument("--runs", type=Path, default=Path("runs"), help="where run folders go (runs)")

@@ -13,19 +13,40 @@ import asyncio
 import concurrent.futures
 import contextlib
 import logging
+import math
+import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
+from urllib.parse import urlsplit
 
 from ocu.cpx import Frame
 from ocu.deck import DeckClient
 from ocu.detector import Detector
+from ocu.firmware import SmConfig
 from ocu.mission import Mission, MissionResult, MissionTimeouts
 from ocu.pipeline import DronePipeline, PipelineStats
 from ocu.radio import CflibLink, RadioLink
 from ocu.telemetry import EventKind, RunLog, RunSummary
 
 log = logging.getLogger(__name__)
+
+#: Half the side of the square, centred on the take-off point, that waypoints
+#: must lie in (m): the drone's own flight area (SmConfig.flight_area_m, read
+#: from the C), so the OCU refuses a plan the drone would refuse.
+DEFAULT_FLIGHT_AREA_M: float = SmConfig.default().flight_area_m
+#: Seconds for each deck's first frame to come and its first DETECTION to go
+#: out before the flight is given up: a drone never takes off blind.
+DEFAULT_DECK_TIMEOUT_S = 10.0
+#: cflib's URI schemes (cflib.crtp's drivers); the two that name a socket need
+#: HOST:PORT.
+RADIO_SCHEMES = ("radio", "usb", "udp", "tcp", "serial", "prrt")
+_SOCKET_SCHEMES = ("udp", "tcp")
+_DECK_POLL_S = 0.05
+
+
+class FlightError(RuntimeError):
+    """The flight cannot start (no camera stream, no detections): nothing flew."""
 
 
 @dataclass(frozen=True)
@@ -71,8 +92,13 @@ async def fly(
     timeouts: MissionTimeouts | None = None,
     link_factory: Callable[[str], RadioLink] = CflibLink,
     capture_time: Callable[[Frame], float | None] | None = None,
+    deck_timeout: float = DEFAULT_DECK_TIMEOUT_S,
 ) -> FlightReport:
-    """Flies every drone's mission at once; each lands on its own failure."""
+    """Flies every drone's mission at once; each lands on its own failure.
+
+    No mission starts (so no drone takes off) before every drone's deck has
+    sent a frame and its pipeline a DETECTION: FlightError after
+    ``deck_timeout`` s otherwise. LinkError where a radio does not open."""
     report = FlightReport(folder=runlog.folder if runlog else None)
     executor = concurrent.futures.ThreadPoolExecutor(
         max_workers=max(len(drones), 1), thread_name_prefix="detector"
@@ -113,6 +139,7 @@ async def fly(
                 link, waypoints, height=height, timeouts=timeouts, runlog=runlog, drone_id=i
             )
             missions.append(mission)
+        await _wait_for_detections(report.drones, decks, deck_timeout, runlog)
         results = await asyncio.gather(*(m.run() for m in missions), return_exceptions=True)
         for run, result in zip(report.drones, results, strict=True):
             if isinstance(result, BaseException):
@@ -134,8 +161,51 @@ async def fly(
     return report
 
 
-def parse_waypoints(text: str) -> list[tuple[float, float]]:
-    """'4,0; 4,2' -> [(4.0, 0.0), (4.0, 2.0)], with a clear error."""
+def deck_problem(stats: PipelineStats, deck: DeckClient) -> str | None:
+    """Why a drone may not take off yet (None: frames come, DETECTIONs go)."""
+    if stats.sent:
+        return None
+    if not stats.received:
+        d = deck.stats
+        return (
+            f"no frame from the deck at {deck.host}:{deck.port} "
+            f"({d.connects} connections, {d.connect_failures} failed connects)"
+        )
+    return (
+        f"{stats.received} frames from the deck at {deck.host}:{deck.port} but no DETECTION "
+        f"sent ({stats.decode_errors} undecodable, {stats.detector_errors} detector errors, "
+        f"{stats.send_errors} radio send errors)"
+    )
+
+
+async def _wait_for_detections(
+    runs: Sequence[DroneRun],
+    decks: Sequence[DeckClient],
+    timeout: float,
+    runlog: RunLog | None,
+) -> None:
+    """Returns once every pipeline has sent a DETECTION; FlightError after timeout."""
+    deadline = time.monotonic() + timeout
+    while True:
+        problems = [
+            (i, problem)
+            for i, (run, deck) in enumerate(zip(runs, decks, strict=True))
+            if run.pipeline is not None and (problem := deck_problem(run.pipeline, deck))
+        ]
+        if not problems:
+            return
+        if time.monotonic() >= deadline:
+            i, problem = problems[0]
+            message = f"drone {i} does not take off blind: {problem} within {timeout:g} s"
+            if runlog:
+                runlog.event(EventKind.ERROR, message, i)
+            raise FlightError(message)
+        await asyncio.sleep(_DECK_POLL_S)
+
+
+def parse_waypoints(text: str, area_m: float = DEFAULT_FLIGHT_AREA_M) -> list[tuple[float, float]]:
+    """'4,0; 4,2' -> [(4.0, 0.0), (4.0, 2.0)], with a clear error; every
+    coordinate finite and within ``area_m`` of the take-off point."""
     points = []
     for part in text.replace(" ", "").split(";"):
         if not part:
@@ -144,6 +214,13 @@ def parse_waypoints(text: str) -> list[tuple[float, float]]:
             x, y = (float(v) for v in part.split(","))
         except ValueError:
             raise ValueError(f"waypoint {part!r} is not 'x,y' in metres") from None
+        if not (math.isfinite(x) and math.isfinite(y)):
+            raise ValueError(f"waypoint {part!r} is not finite")
+        if abs(x) > area_m or abs(y) > area_m:
+            raise ValueError(
+                f"waypoint {part!r} is outside the flight area (|x|, |y| <= {area_m:g} m "
+                "from the take-off point; --area)"
+            )
         points.append((x, y))
     if not points:
         raise ValueError("no waypoints given")
@@ -158,3 +235,24 @@ def parse_host_port(text: str, default_port: int = 5000) -> tuple[str, int]:
     if not host or not port.isdigit() or not 0 < int(port) < 65536:
         raise ValueError(f"{text!r} is not HOST:PORT")
     return host, int(port)
+
+
+def check_radio_uri(uri: str) -> str:
+    """uri if it names a cflib link (radio://0/80/2M/E7E7E7E7E7, udp://HOST:PORT,
+    ...), else a ValueError that says what is expected; whether the link opens
+    is only known when it is opened."""
+    expected = "a cflib URI such as radio://0/80/2M/E7E7E7E7E7 or udp://HOST:PORT"
+    try:
+        parts = urlsplit(uri)
+    except ValueError:
+        raise ValueError(f"radio {uri!r} is not {expected}") from None
+    if parts.scheme not in RADIO_SCHEMES or not parts.netloc:
+        raise ValueError(f"radio {uri!r} is not {expected}")
+    if parts.scheme in _SOCKET_SCHEMES:
+        try:
+            port = parts.port  # ValueError outside 0..65535 or not a number
+        except ValueError:
+            port = None
+        if not parts.hostname or not port:
+            raise ValueError(f"radio {uri!r} needs HOST:PORT with a port in 1..65535")
+    return uri

@@ -87,3 +87,71 @@ def test_sim_serves_a_deck_stream_until_interrupted():
     finally:
         if proc.poll() is None:
             proc.kill()
+
+
+def _problem_lines(out: str) -> list[str]:
+    """The lines that explain a refusal: argparse's usage block (which comes
+    before its one error line) and the run folder's address are not one."""
+    return [
+        line
+        for line in out.splitlines()
+        if line.strip() and not line.startswith(("usage:", " ", "run folder:"))
+    ]
+
+
+# (argv, exit status, words the one line must contain); {tmp} is a fresh folder
+# holding a plain file "afile".
+BAD_INPUT = [
+    (["fly", "--radio", "foo"], 2, "'foo'"),
+    (["fly", "--radio", "http://x"], 2, "http://x"),
+    (["fly", "--radio", "udp://127.0.0.1:99999"], 2, "udp://127.0.0.1:99999"),
+    (["fly", "--radio", "udp://127.0.0.1"], 2, "udp://127.0.0.1"),
+    (["fly", "--waypoints", "nan,0"], 2, "nan,0"),
+    (["fly", "--waypoints", "4,0; inf,0"], 2, "inf,0"),
+    (["fly", "--waypoints", "4,0; 60,0"], 2, "outside"),
+    (["fly", "--waypoints", "4,0", "--area", "-1"], 2, "--area"),
+    (["fly", "--height", "nan"], 2, "--height"),
+    (["fly", "--height", "5"], 2, "--height"),
+    (["fly", "--height", "-1"], 2, "--height"),
+    (["fly", "--flight-timeout", "-1"], 2, "--flight-timeout"),
+    (["fly", "--deck-timeout", "0"], 2, "--deck-timeout"),
+    (["fly", "--runs", "{tmp}/afile"], 2, "afile"),
+    (["fly", "--runs", "/proc/no-such-dir"], 2, "no-such-dir"),
+    (["record", "{tmp}/rec", "--port", "99999"], 2, "--port"),
+    (["record", "{tmp}/rec", "--every", "0"], 2, "--every"),
+    (["record", "{tmp}/rec", "--frames", "0"], 2, "--frames"),
+    (["record", "{tmp}/rec", "--duration", "-1"], 2, "--duration"),
+    (["record", "{tmp}/rec", "--connect-timeout", "0"], 2, "--connect-timeout"),
+    (["record", "{tmp}/afile"], 2, "afile"),
+    (["record", "/proc/no-such-dir"], 2, "no-such-dir"),
+    (["record", "--split", "/nonexistent"], 2, "/nonexistent"),
+    (["record", "--split", "{tmp}", "--fractions", "0.5", "0.5", "0.5"], 2, "fractions"),
+    (["demo", "--detector", "/nonexistent.onnx"], 2, "/nonexistent.onnx"),
+    (["experiment", "paper", "--runs", "-1"], 2, "--runs"),
+    (["experiment", "paper", "--runs", "0"], 2, "--runs"),
+    (["eval", "/nonexistent"], 2, "/nonexistent"),
+    # Runtime failures: the input is fine, the world is not.
+    (["fly", "--radio", "radio://0/80/2M/E7E7E7E7E7"], 1, "Crazyradio"),
+    (["record", "{tmp}/rec", "--deck", "127.0.0.1:9", "--connect-timeout", "0.5"], 1, "no frame"),
+]
+
+
+@pytest.mark.parametrize(
+    ("argv", "status", "words"), BAD_INPUT, ids=[" ".join(c[0]) for c in BAD_INPUT]
+)
+def test_bad_input_is_one_line_never_a_traceback(argv, status, words, tmp_path, capsys):
+    (tmp_path / "afile").write_text("")
+    argv = [a.replace("{tmp}", str(tmp_path)) for a in argv]
+    if argv[0] == "fly" and "--runs" not in argv:
+        argv += ["--runs", str(tmp_path / "runs")]
+    try:
+        code = main(argv)
+    except SystemExit as exc:  # argparse's refusals
+        code = exc.code
+    out = capsys.readouterr()
+    text = out.out + out.err
+    assert "Traceback" not in text
+    assert code == status, text
+    lines = _problem_lines(text)
+    assert len(lines) == 1, text
+    assert words in lines[0], text

@@ -425,6 +425,13 @@ def get_args_parser(add_help: bool = True) -> argparse.ArgumentParser:
 
 
 def main(args: argparse.Namespace) -> int:
+    from ocu.train.data import annotations_path
+
+    # Checked here, not deep inside pycocotools: a mistyped path is one line.
+    for what, path in (("data", annotations_path(args.data)), ("--model", Path(args.model))):
+        if not path.is_file():
+            print(f"nanonav eval: {what} {path}: no such file", file=sys.stderr)
+            return 2
     report = evaluate_folder(args.model, args.data, args.jpeg_quality, args.window, args.out_dir)
     print(format_report(report))
     if args.out_dir:

@@ -17,7 +17,10 @@ from __future__ import annotations
 
 import argparse
 import asyncio
+import contextlib
 import json
+import logging
+import os
 import random
 import sys
 import time
@@ -28,7 +31,19 @@ from typing import Any
 import cv2
 import numpy as np
 
-__all__ = ["cli", "get_args_parser", "main", "record_frames", "split_coco"]
+__all__ = ["NoFrames", "cli", "get_args_parser", "main", "record_frames", "split_coco"]
+
+log = logging.getLogger(__name__)
+
+#: The COCO file is rewritten after this many saved frames (and at the end), so
+#: a kill -9 loses at most this many frames' entries (their PNGs stay).
+SAVE_EVERY = 10
+#: How often the recorder looks at the deck client's failed connects.
+_WATCH_PERIOD_S = 0.1
+
+
+class NoFrames(RuntimeError):
+    """Not one frame arrived: the deck is unreachable or silent."""
 
 
 def _categories() -> list[dict[str, Any]]:
@@ -46,8 +61,24 @@ def _write_coco(out: Path, images: list[dict[str, Any]], info: dict[str, Any]) -
         "categories": _categories(),
     }
     path = out / "annotations.json"
-    path.write_text(json.dumps(coco, indent=1) + "\n")
+    # A temporary file renamed over the old one: a kill mid-write leaves the
+    # previous complete file, never half of one.
+    tmp = path.with_name(path.name + ".tmp")
+    tmp.write_text(json.dumps(coco, indent=1) + "\n")
+    os.replace(tmp, path)
     return path
+
+
+def _info(every: int) -> dict[str, Any]:
+    return {"description": "AI-deck frames recorded by nanonav", "every": every}
+
+
+def prepare_out(out_dir: str | Path, every: int = 1) -> Path:
+    """Makes ``<out>/images`` and an empty COCO file; OSError where the folder
+    cannot be written (a file, no permission), before any frame is awaited."""
+    out = Path(out_dir)
+    (out / "images").mkdir(parents=True, exist_ok=True)
+    return _write_coco(out, [], _info(every))
 
 
 async def record_frames(
@@ -57,23 +88,53 @@ async def record_frames(
     every: int = 1,
     prefix: str = "deck",
     duration_s: float | None = None,
+    first_frame_timeout_s: float | None = None,
+    save_every: int = SAVE_EVERY,
 ) -> Path:
     """Saves frames (anything with ``to_gray()``, e.g. ``ocu.cpx.Frame``) from
-    ``frames`` until ``max_frames`` are saved or ``duration_s`` passes; writes
-    the COCO file (also when interrupted) and returns its path."""
+    ``frames`` until ``max_frames`` are saved, ``duration_s`` of wall clock pass
+    or ``frames`` ends; writes the COCO file every ``save_every`` saved frames
+    and at the end (also when interrupted) and returns its path. A frame that
+    does not decode (a garbage JPEG) is logged and skipped. NoFrames if no
+    frame at all came within ``first_frame_timeout_s`` (or ``duration_s``)."""
+    if max_frames < 1 or every < 1 or save_every < 1:
+        raise ValueError("max_frames, every and save_every must be >= 1")
+    if duration_s is not None and duration_s < 0:
+        raise ValueError(f"duration_s must be >= 0, got {duration_s}")
     out = Path(out_dir)
-    (out / "images").mkdir(parents=True, exist_ok=True)
+    prepare_out(out, every)
     images: list[dict[str, Any]] = []
     start = time.monotonic()
+    end = None if duration_s is None else start + duration_s
+    first_end = None if first_frame_timeout_s is None else start + first_frame_timeout_s
     seen = 0
+    undecodable = 0
+    iterator = frames.__aiter__()
     try:
-        async for frame in frames:
+        while len(images) < max_frames:
+            limits = [t for t in (end, first_end if not seen else None) if t is not None]
+            timeout = max(0.0, min(limits) - time.monotonic()) if limits else None
+            try:
+                frame = await asyncio.wait_for(iterator.__anext__(), timeout)
+            except StopAsyncIteration:
+                break
+            except asyncio.TimeoutError:
+                if not seen:
+                    waited = time.monotonic() - start
+                    raise NoFrames(f"no frame arrived in {waited:.1f} s") from None
+                break  # the wall-clock limit
             seen += 1
             if (seen - 1) % every:
                 continue
-            gray = np.ascontiguousarray(frame.to_gray())
+            try:
+                gray = np.ascontiguousarray(frame.to_gray())
+            except Exception as exc:  # the peer's bytes (a bad JPEG): counted, skipped
+                undecodable += 1
+                log.warning("frame %s skipped (#%d undecodable): %s", frame.seq, undecodable, exc)
+                continue
             name = f"{prefix}_{len(images):06d}.png"
-            cv2.imwrite(str(out / "images" / name), gray)
+            if not cv2.imwrite(str(out / "images" / name), gray):
+                raise OSError(f"cannot write {out / 'images' / name}")
             images.append(
                 {
                     "id": len(images) + 1,
@@ -83,14 +144,10 @@ async def record_frames(
                     "seq": int(getattr(frame, "seq", seen - 1)),
                 }
             )
-            if len(images) >= max_frames:
-                break
-            if duration_s is not None and time.monotonic() - start >= duration_s:
-                break
+            if len(images) % save_every == 0:
+                _write_coco(out, images, _info(every))
     finally:
-        path = _write_coco(
-            out, images, {"description": "AI-deck frames recorded by nanonav", "every": every}
-        )
+        path = _write_coco(out, images, {**_info(every), "undecodable": undecodable})
     return path
 
 
@@ -145,6 +202,8 @@ def split_coco(
 
 
 def get_args_parser(add_help: bool = True) -> argparse.ArgumentParser:
+    from ocu.cli import nonnegative_float, port_number, positive_float, positive_int
+
     p = argparse.ArgumentParser(
         description="Save live AI-deck frames as PNGs + an empty COCO file for labelling "
         "(or, with --split, split a labelled COCO folder 80/10/10)",
@@ -159,10 +218,18 @@ def get_args_parser(add_help: bool = True) -> argparse.ArgumentParser:
         "deck's access point; 127.0.0.1:5000 for `nanonav sim`)",
     )
     p.add_argument("--host", default=None, help="deck address alone (--deck says both)")
-    p.add_argument("--port", type=int, default=None)
-    p.add_argument("--frames", type=int, default=1000, help="stop after this many saved")
-    p.add_argument("--every", type=int, default=1, help="keep every n-th frame")
-    p.add_argument("--duration", type=float, default=None, help="stop after this many s")
+    p.add_argument("--port", type=port_number, default=None)
+    p.add_argument("--frames", type=positive_int, default=1000, help="stop after this many saved")
+    p.add_argument("--every", type=positive_int, default=1, help="keep every n-th frame")
+    p.add_argument(
+        "--duration", type=nonnegative_float, default=None, help="stop after this many s"
+    )
+    p.add_argument(
+        "--connect-timeout",
+        type=positive_float,
+        default=10.0,
+        help="give up (exit 1) if no frame at all arrives within this many s (10)",
+    )
     p.add_argument("--prefix", default="deck")
     p.add_argument("--bayer", action="store_true", help="the camera is the colour module")
     p.add_argument(
@@ -178,6 +245,17 @@ def get_args_parser(add_help: bool = True) -> argparse.ArgumentParser:
 
 class BadDeckAddress(ValueError):
     """--deck is not HOST:PORT."""
+
+
+async def _watch_connects(client: Any) -> None:
+    """One warning per failed connect: an unreachable deck is not silent."""
+    reported = 0
+    while True:
+        failures = client.stats.connect_failures
+        if failures > reported:
+            reported = failures
+            log.warning("%s: connect failed (attempt %d), retrying", client.label, failures)
+        await asyncio.sleep(_WATCH_PERIOD_S)
 
 
 async def _record(args: argparse.Namespace) -> Path:
@@ -196,27 +274,83 @@ async def _record(args: argparse.Namespace) -> Path:
     if args.port:
         kw["port"] = args.port
     async with DeckClient(**kw) as client:
-        return await record_frames(
-            client.frames(), args.out_dir, args.frames, args.every, args.prefix, args.duration
-        )
+        watch = asyncio.get_running_loop().create_task(_watch_connects(client))
+        try:
+            return await record_frames(
+                client.frames(),
+                args.out_dir,
+                args.frames,
+                args.every,
+                args.prefix,
+                args.duration,
+                first_frame_timeout_s=getattr(args, "connect_timeout", None),
+            )
+        except NoFrames as exc:
+            raise NoFrames(
+                f"{client.label}: {exc} ({client.stats.connect_failures} failed connects)"
+            ) from None
+        finally:
+            watch.cancel()
+            with contextlib.suppress(asyncio.CancelledError):
+                await watch
+
+
+def _saved(out_dir: str | Path) -> int:
+    with contextlib.suppress(OSError, ValueError, KeyError):
+        return len(json.loads((Path(out_dir) / "annotations.json").read_text())["images"])
+    return 0
+
+
+def _error(message: str) -> None:
+    print(f"nanonav record: {message}", file=sys.stderr)
 
 
 def main(args: argparse.Namespace) -> int:
+    from ocu.cli import OperatorStop, one_line, run_stoppable
+
+    logging.basicConfig(level=logging.WARNING, format="%(levelname)s %(name)s: %(message)s")
     if args.split:
-        for split, path in split_coco(args.split, args.seed, tuple(args.fractions)).items():
+        try:
+            paths = split_coco(args.split, args.seed, tuple(args.fractions))
+        except (OSError, ValueError, KeyError) as exc:  # JSONDecodeError is a ValueError
+            _error(f"--split {args.split}: {one_line(exc)}")
+            return 2
+        for split, path in paths.items():
             n = len(json.loads(path.read_text())["images"])
             print(f"{split}: {n} images -> {path}")
         return 0
     if not args.out_dir:
-        print("error: give OUT_DIR to record into (or --split DATA)", file=sys.stderr)
+        _error("give OUT_DIR to record into (or --split DATA)")
+        return 2
+    if args.deck:
+        from ocu.server import parse_host_port
+
+        try:
+            parse_host_port(args.deck)
+        except ValueError as exc:  # before anything is opened or written
+            _error(f"--deck: {exc}")
+            return 2
+    try:
+        prepare_out(args.out_dir, args.every)
+    except OSError as exc:
+        _error(f"cannot record into {args.out_dir}: {exc.strerror or one_line(exc)}")
         return 2
     try:
-        path = asyncio.run(_record(args))
+        path = run_stoppable(_record(args))
     except BadDeckAddress as exc:
-        print(f"error: --deck: {exc}", file=sys.stderr)
+        _error(f"--deck: {exc}")
         return 2
+    except NoFrames as exc:
+        _error(one_line(exc))
+        return 1
+    except OSError as exc:
+        _error(f"recording failed: {one_line(exc)}")
+        return 1
+    except OperatorStop as stop:
+        _error(f"{stop}: {_saved(args.out_dir)} frames -> {args.out_dir}/annotations.json")
+        return stop.exit_status
     except KeyboardInterrupt:
-        print("interrupted", file=sys.stderr)
+        _error("interrupted")
         return 130
     n = len(json.loads(path.read_text())["images"])
     print(f"{n} frames -> {path}")
