@@ -155,3 +155,52 @@ def test_bad_input_is_one_line_never_a_traceback(argv, status, words, tmp_path, 
     lines = _problem_lines(text)
     assert len(lines) == 1, text
     assert words in lines[0], text
+
+
+@pytest.mark.integration
+@pytest.mark.timeout(120)
+async def test_sigterm_lands_the_drone_and_writes_the_summary(tmp_path):
+    """`kill` of `nanonav fly` is an operator stop: the drone lands, the run
+    folder is complete, the exit status is 128 + SIGTERM."""
+    import asyncio
+    import json
+
+    from ocu.firmware import State
+    from ocu.sim.runtime import SimConfig, SimRuntime
+    from ocu.sim.world import paper_scenario
+
+    runtime = SimRuntime(SimConfig(scenario=paper_scenario(), deck_port=0, radio_port=0))
+    async with runtime:
+        host, port = runtime.deck_address
+        proc = await asyncio.create_subprocess_exec(
+            sys.executable,
+            *("-m", "ocu.cli", "fly", "--deck", f"{host}:{port}", "--radio", runtime.radio_uri),
+            *("--waypoints", "4,0", "--runs", str(tmp_path)),
+            stdout=asyncio.subprocess.PIPE,
+            stderr=asyncio.subprocess.STDOUT,
+            env={**os.environ, "PYTHONUNBUFFERED": "1"},
+        )
+        try:
+            deadline = time.monotonic() + 60
+            while runtime.sm.state != State.READY:
+                assert time.monotonic() < deadline and proc.returncode is None, "never ready"
+                await asyncio.sleep(0.05)
+            proc.send_signal(signal.SIGTERM)
+            out, _ = await asyncio.wait_for(proc.communicate(), 30)
+        finally:
+            if proc.returncode is None:
+                proc.kill()
+                await proc.wait()
+        text = out.decode()
+        assert proc.returncode == 143, text
+        deadline = time.monotonic() + 5
+        while runtime.sm.state != State.GROUND or runtime.drone.airborne:
+            assert time.monotonic() < deadline, "the drone did not land"
+            await asyncio.sleep(0.05)
+    assert "Traceback" not in text and "CancelledError" not in text
+    (folder,) = tmp_path.iterdir()
+    assert (folder / "summary.json").is_file()
+    events = [json.loads(line) for line in (folder / "events.jsonl").read_text().splitlines()]
+    messages = [e["message"] for e in events]
+    assert "mission aborted: operator stop (SIGTERM)" in messages
+    assert "stop" in messages  # the STOP command went out

@@ -130,3 +130,73 @@ async def test_one_process_flies_two_drones_at_once(tmp_path):
     assert all(d.pipeline.processed > 3 for d in report.drones)
     frames = load_jsonl(tmp_path / "two" / "frames.jsonl")
     assert {f["drone_id"] for f in frames} == {0, 1}
+
+
+def test_waypoints_must_be_finite_and_inside_the_flight_area():
+    from ocu.server import DEFAULT_FLIGHT_AREA_M
+
+    for text in ("nan,0", "0,inf", "4,0; -inf,1"):
+        with pytest.raises(ValueError, match="not finite"):
+            parse_waypoints(text)
+    edge = DEFAULT_FLIGHT_AREA_M
+    assert parse_waypoints(f"{edge},-{edge}") == [(edge, -edge)]
+    with pytest.raises(ValueError, match=r"'4,0\.5'.*outside the flight area"):
+        parse_waypoints("1,0; 4,0.5", area_m=3.0)
+    assert parse_waypoints("60,0", area_m=100.0) == [(60.0, 0.0)]
+
+
+def test_radio_uris_are_checked_before_anything_opens():
+    from ocu.server import check_radio_uri
+
+    for good in ("radio://0/80/2M/E7E7E7E7E7", "udp://127.0.0.1:19850", "usb://0"):
+        assert check_radio_uri(good) == good
+    for bad in ("foo", "http://x", "radio://", "udp://127.0.0.1", "udp://h:0", "udp://h:99999"):
+        with pytest.raises(ValueError, match="radio"):
+            check_radio_uri(bad)
+
+
+async def test_no_takeoff_without_a_deck_stream(tmp_path):
+    """A live radio and a deck where nothing listens: the flight is given up
+    within the deck timeout and no command ever reaches the drone."""
+    import socket
+
+    from ocu.server import FlightError
+
+    with socket.socket() as s:  # a port where nothing listens
+        s.bind(("127.0.0.1", 0))
+        dead_port = s.getsockname()[1]
+    async with simulated_drone() as (app, peer):
+        start = asyncio.get_running_loop().time()
+        with RunLog(tmp_path / "blind") as runlog, pytest.raises(FlightError) as exc:
+            await fly(
+                [DroneSpec("127.0.0.1", dead_port, peer.uri)],
+                FakeDetector([]),
+                [(0.5, 0.0)],
+                runlog=runlog,
+                timeouts=TIMEOUTS,
+                deck_timeout=1.0,
+            )
+        elapsed = asyncio.get_running_loop().time() - start
+        await asyncio.sleep(0.5)  # anything sent late would show now
+        assert app.sm.state == State.GROUND
+    assert elapsed < 4.0
+    assert "no frame from the deck" in str(exc.value) and str(dead_port) in str(exc.value)
+    events = load_jsonl(tmp_path / "blind" / "events.jsonl")
+    assert not [e for e in events if e["kind"] == "command"]  # no TAKEOFF, nothing
+
+
+async def test_no_takeoff_while_no_detection_goes_out(tmp_path):
+    """Frames arrive but none decodes (so no DETECTION is sent): no takeoff."""
+    from ocu.server import FlightError
+
+    garbage = encode_frame(b"\xff\xd8 garbage " * 40, 324, 244, FrameFormat.JPEG)
+    async with simulated_drone() as (app, peer), FrameStreamer([garbage], fps=20) as deck:
+        with pytest.raises(FlightError, match="no DETECTION sent"):
+            await fly(
+                [DroneSpec(*deck.address, peer.uri)],
+                FakeDetector([]),
+                [(0.5, 0.0)],
+                timeouts=TIMEOUTS,
+                deck_timeout=1.0,
+            )
+        assert app.sm.state == State.GROUND
