@@ -43,6 +43,10 @@ COMMAND_PERIOD_S = 0.1
 #: While nothing is to be confirmed, the last command is resent this often so
 #: that the drone's link watchdog sees the OCU alive even without a camera.
 KEEPALIVE_PERIOD_S = 0.5
+#: A flying drone whose estimate stays this close to the floor this long has
+#: crashed, whatever its state machine says (the OCU's own crash check).
+FLOOR_Z_M = 0.05
+FLOOR_S = 1.0
 
 
 def _takeoff_failed(s: StateMsg) -> bool:
@@ -90,6 +94,7 @@ class DroneLink:
         self._changed = asyncio.Condition()
         self._task: asyncio.Task[None] | None = None
         self._failure: BaseException | None = None
+        self._floor_since: float | None = None  # monotonic, see on_floor_s
 
     @property
     def failure(self) -> BaseException | None:
@@ -137,6 +142,7 @@ class DroneLink:
         self.status.packets += 1
         if isinstance(msg, Pose):
             self.status.pose = msg
+            self._watch_floor(msg)
             if self.runlog:
                 self.runlog.pose(
                     PoseRecord(
@@ -156,6 +162,19 @@ class DroneLink:
         self._on_state(msg)
         async with self._changed:
             self._changed.notify_all()
+
+    def _watch_floor(self, pose: Pose) -> None:
+        s = self.status.state
+        flying = s is not None and s.state in (State.HOVERING, State.READY)
+        if flying and pose.z < FLOOR_Z_M:
+            if self._floor_since is None:
+                self._floor_since = time.monotonic()
+        else:
+            self._floor_since = None
+
+    def on_floor_s(self) -> float:
+        """Seconds the POSE has been at floor level while STATE said flying."""
+        return 0.0 if self._floor_since is None else time.monotonic() - self._floor_since
 
     def _on_state(self, msg: StateMsg) -> None:
         old = self.status.state
@@ -345,6 +364,10 @@ class Mission:
                 break
             if s is not None and s.event == Event.PLAN_REFUSED:
                 raise MissionError("the drone refused the plan")
+            if s is not None and s.event == Event.PLAN_OUT_OF_AREA:
+                raise MissionError(
+                    "the drone refused the plan: a waypoint is beyond its flight area"
+                )
             if time.monotonic() > deadline:
                 raise MissionError("the drone did not confirm the plan")
         if self.runlog:
@@ -383,11 +406,20 @@ class Mission:
                 lambda s: s.state == State.READY, self.timeouts.confirm, "ready"
             )
             await self.drone.wait_for(
-                lambda s: bool(s.flags & StateFlag.PLAN_DONE) or s.state != State.READY,
+                lambda s: (
+                    bool(s.flags & StateFlag.PLAN_DONE)
+                    or s.state != State.READY
+                    or self.drone.on_floor_s() >= FLOOR_S
+                ),
                 self.timeouts.flight,
                 "the final waypoint",
             )
             s = self.drone.status.state
+            if self.drone.on_floor_s() >= FLOOR_S:
+                raise MissionError(
+                    f"the drone crashed: on the floor (z < {FLOOR_Z_M} m) for "
+                    f"{self.drone.on_floor_s():.1f} s while {State(s.state).name.lower()}"
+                )
             if s.flags & StateFlag.CRASHED:
                 raise MissionError("the drone crashed (its supervisor stopped the motors)")
             if not (s.flags & StateFlag.PLAN_DONE):

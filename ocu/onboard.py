@@ -20,7 +20,7 @@ from dataclasses import dataclass
 from typing import Any, Protocol
 
 from ocu.crtp_udp import CrtpUdpPeer
-from ocu.firmware import Pose, Setpoint, SmOutput, StateMachine
+from ocu.firmware import Check, Pose, Setpoint, SmOutput, StateMachine
 from ocu.radio import LinkError, RadioLink
 
 TICK_MS = 10  # app_main.c's control period
@@ -90,7 +90,13 @@ class OnboardApp:
         return self.sm.handle_packet(now_ms, data)
 
     def tick(self, now_ms: int) -> list[bytes]:
-        """One control tick; returns the downlink packets to send."""
+        """One control tick; returns the downlink packets to send.
+
+        An airframe that reports ``crashed`` (the simulator's drone after a
+        collision in the air) stands for the firmware's supervisor detecting
+        the tumble: the app's supervisor check fails, as on the drone."""
+        if getattr(self.airframe, "crashed", False):
+            self.sm.set_checks(Check.ALL & ~Check.SUPERVISOR)
         self.last = self.sm.step(now_ms, self.airframe.estimate())
         packets = self.sm.downlink(now_ms)
         self.airframe.apply(self.last, TICK_MS / 1000)

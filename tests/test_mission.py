@@ -172,3 +172,38 @@ async def test_the_ocu_waits_for_a_drone_that_just_booted():
         result = await Mission(link, [(0.3, 0.0)], timeouts=FAST).run()
         perception.cancel()
     assert result.completed, result.aborted
+
+
+async def test_a_drone_on_the_floor_while_ready_ends_the_mission_as_a_crash():
+    # The drone's own checks missed it (a firmware without crash detection):
+    # POSE at floor level for a second while STATE says ready is a crash.
+    async with drone_and_ocu() as (app, link, _):
+        perception = asyncio.get_running_loop().create_task(perceive_nothing(link))
+        mission = Mission(link, [(5.0, 0.0)], timeouts=FAST)
+        task = asyncio.get_running_loop().create_task(mission.run())
+        while app.sm.state != State.READY:
+            await asyncio.sleep(0.02)
+        await asyncio.sleep(0.3)
+        app.airframe = FloorAirframe(app.airframe)  # it fell
+        t0 = asyncio.get_running_loop().time()
+        result = await asyncio.wait_for(task, 10.0)
+        waited = asyncio.get_running_loop().time() - t0
+        perception.cancel()
+    assert not result.completed
+    assert "crashed" in (result.aborted or "") and "on the floor" in (result.aborted or "")
+    assert waited < 3.0
+
+
+class FloorAirframe:
+    """An airframe lying on the floor whatever it is told (a crashed drone
+    whose state machine did not notice)."""
+
+    def __init__(self, inner: LagAirframe) -> None:
+        self.inner = inner
+
+    def estimate(self):
+        e = self.inner.estimate()
+        return dataclasses.replace(e, z=0.0)
+
+    def apply(self, out, dt: float) -> None:
+        pass

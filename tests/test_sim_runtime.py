@@ -229,3 +229,29 @@ async def test_the_real_camera_renders_the_paper_scenario_from_the_true_pose():
     outcome = rt.outcome()
     assert not outcome.collided and not outcome.reached_final and not outcome.landed
     assert outcome.final_distance_m == pytest.approx(4.0)
+
+
+async def test_a_collision_ends_the_mission_at_once_as_a_crash(tmp_path):
+    # A detector that never sees the head-on obstacle: the drone hits it. The
+    # simulated supervisor (the drone's crash) ends the flight onboard, and
+    # the OCU's mission ends with the crash instead of its 120 s timeout.
+    from ocu.detector import FakeDetector
+    from ocu.firmware import Event
+    from ocu.protocol import ObstacleClass
+    from ocu.sim.demo import run_demo
+    from ocu.sim.world import paper_scenario
+
+    loop = asyncio.get_running_loop()
+    t0 = loop.time()
+    result = await run_demo(
+        paper_scenario(ObstacleClass.LARGE), FakeDetector(), runs_root=tmp_path, name="blind"
+    )
+    took = loop.time() - t0
+    o = result.outcome
+    assert o.collided and o.crashed
+    assert "crashed" in [name for _, name in o.events]
+    run = result.report.drones[0].result
+    assert run is not None and not run.completed and "crash" in (run.aborted or "")
+    assert took < 30.0
+    assert "CRASHED" in (result.folder / "summary.txt").read_text()
+    assert Event.CRASHED.name.lower() in (result.folder / "events.jsonl").read_text()

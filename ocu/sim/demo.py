@@ -32,6 +32,8 @@ log = logging.getLogger(__name__)
 
 #: After the mission ends, how long the simulator may take to settle on the floor.
 LANDING_GRACE_S = 5.0
+#: After a crash, how long the OCU may take to end the mission on its own.
+CRASH_GRACE_S = 5.0
 
 
 @dataclass
@@ -129,17 +131,21 @@ async def _fly_demo(
             capture_time=capture_time,
         )
     )
+    crashed_at: float | None = None
+    loop = asyncio.get_running_loop()
     while not flight.done():
         await asyncio.wait({flight}, timeout=0.1)
-        if runtime.outcome().crashed and not flight.done():
-            # A real OCU would not know; the simulator does, and a
-            # demo need not wait for the mission's flight timeout.
+        if crashed_at is None and runtime.outcome().crashed:
+            crashed_at = loop.time()
+        if crashed_at is not None and loop.time() - crashed_at > CRASH_GRACE_S:
+            # The drone reports a crash and the OCU ends the mission on it;
+            # should that fail, the simulator knows and need not wait for
+            # the mission's flight timeout.
             runlog.event(EventKind.ERROR, "the simulated drone crashed", 0)
             flight.cancel()
             with contextlib.suppress(asyncio.CancelledError):
                 await flight
     report = flight.result() if not flight.cancelled() else FlightReport(folder=folder)
-    loop = asyncio.get_running_loop()
     deadline = loop.time() + LANDING_GRACE_S
     while not runtime.finished and loop.time() < deadline:
         await asyncio.sleep(0.05)
