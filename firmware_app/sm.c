@@ -58,6 +58,7 @@ void sm_config_default(sm_config_t *cfg) {
   cfg->preflight_timeout_ms = 3000;
   cfg->release_ms = 500;
   cfg->flight_area_m = 50.0f;
+  cfg->resume_frames = 3;
 }
 
 int sm_config_check(const sm_config_t *cfg) {
@@ -75,7 +76,8 @@ int sm_config_check(const sm_config_t *cfg) {
   }
   bool ok = cfg->perception_timeout_ms > 0 && cfg->link_timeout_ms > 0 &&
             cfg->state_period_ms > 0 && cfg->preflight_timeout_ms > 0 &&
-            cfg->flight_area_m >= 1.0f && cfg->flight_area_m <= 1000.0f;
+            cfg->flight_area_m >= 1.0f && cfg->flight_area_m <= 1000.0f &&
+            cfg->resume_frames >= 1 && cfg->resume_frames <= 100;
   return ok ? SM_OK : SM_ERR_INVALID;
 }
 
@@ -249,7 +251,7 @@ static bool handle_detection(sm_t *sm, uint32_t now_ms,
   sm->last_detection_ms = now_ms;
   sm->last_frame_seq = det->frame_seq;
   sm->have_frame = true;
-  if (sm->perception_hold) {
+  if (sm->perception_hold && ++sm->resume_count >= sm->cfg.resume_frames) {
     sm->perception_hold = false;
     emit(sm, SM_EVENT_PERCEPTION_RESUMED);
   }
@@ -435,6 +437,7 @@ void sm_step(sm_t *sm, uint32_t now_ms, const sm_pose_t *pose,
   if (sm->state == SM_STATE_READY && !sm->perception_hold &&
       elapsed_ms(now_ms, sm->last_detection_ms) > sm->cfg.perception_timeout_ms) {
     sm->perception_hold = true;
+    sm->resume_count = 0;
     sm->hold = *now_pose;
     emit(sm, SM_EVENT_PERCEPTION_LOST);
   }

@@ -13,7 +13,10 @@
  *
  * Failsafes (times configurable):
  *  - no DETECTION for perception_timeout_ms while ready: hold position (the
- *    planner must not fly blind); it resumes with the next DETECTION.
+ *    planner must not fly blind); it resumes after resume_frames DETECTIONs
+ *    of new frames, which the planner's filters take in while it holds, so
+ *    that it does not fly on the first, already old, view of an obstacle it
+ *    has come close to.
  *  - no uplink from the mission master for link_timeout_ms while airborne:
  *    land. Only what the master's mission consists of counts as link: an
  *    accepted command or a resend of the last accepted one (the OCU's
@@ -127,6 +130,7 @@ typedef struct {
                                  then the commander is given back (500) */
   float flight_area_m;        /* waypoints within |x|, |y| <= this of the
                                  takeoff point, m (50; 1 .. 1000) */
+  uint32_t resume_frames;     /* DETECTIONs that end a perception hold (3; 1 .. 100) */
 } sm_config_t;
 
 typedef struct {
@@ -175,6 +179,7 @@ typedef struct {
   bool reset_sent;      /* the pre-flight estimator reset went out */
   bool crashed;         /* the last flight ended in a supervisor fault */
   bool have_frame;      /* last_frame_seq is valid (this flight) */
+  uint8_t resume_count; /* DETECTIONs since the perception hold began */
   uint8_t checks;       /* SM_CHECK_* bits of the last sm_set_checks */
   uint8_t last_event;
   uint8_t last_cmd_result;

@@ -214,6 +214,7 @@ class SmConfig:
     preflight_timeout_ms: int
     release_ms: int
     flight_area_m: float  # m
+    resume_frames: int
 
     @classmethod
     def default(cls) -> SmConfig:

@@ -74,3 +74,14 @@ def test_lockstep_and_real_time_agree_on_a_fixed_scenario(tmp_path):
     assert abs(o.path_length_m - lock.path_m) / lock.path_m < 0.15
     assert abs(o.completion_s * 1000 - lock.completion_ms) / lock.completion_ms < 0.25
     assert (real.folder / "topview.png").exists() and (real.folder / "latency.png").exists()
+
+
+def test_a_deck_outage_at_the_worst_moment_holds_then_resumes():
+    out = run_lockstep(RunConfig(scenario=LARGE, k_vel=1.5, seed=0, outage_s=2.0))
+    names = [name for _, name in out.events]
+    assert "DECK_OUTAGE" in names
+    after = names[names.index("DECK_OUTAGE") :]
+    assert after.index("PERCEPTION_LOST") < after.index("PERCEPTION_RESUMED")
+    t = dict((name, ms) for ms, name in reversed(out.events))
+    assert 2000 <= t["PERCEPTION_RESUMED"] - t["DECK_OUTAGE"] <= 3200  # outage + delay
+    assert out.frames > out.detections_sent  # the frames of the outage never arrived

@@ -323,7 +323,13 @@ def test_no_detection_for_half_a_second_holds_position():
     assert StateFlag.PERCEPTION_HOLD in StateFlag(d.state_msg().flags)
     out = d.tick(10)
     assert (out.x, out.y) == held
-    d.detect_none()
+    # It resumes after resume_frames detections of new frames, not the first:
+    # the first view after an outage is already old (the camera link's delay).
+    for frame in range(1, SmConfig.default().resume_frames):
+        d.detect_none(frame=frame)
+        out = d.tick()
+        assert out.setpoint == Setpoint.HOLD and (out.x, out.y) == held
+    d.detect_none(frame=d.sm.rx_errors + 100)
     out = d.tick()
     assert out.setpoint == Setpoint.VELOCITY
     assert d.sm.last_event == Event.PERCEPTION_RESUMED

@@ -55,6 +55,9 @@ class RunConfig:
     drone: DroneParams = field(default_factory=DroneParams)
     camera: CameraConfig = field(default_factory=CameraConfig)
     max_time_s: float = 60.0
+    # A deck outage of this long (s), from the first tick the planner finds an
+    # obstacle critical (risk > 0): the worst moment to lose the camera.
+    outage_s: float = 0.0
 
     def link_timing(self) -> LinkTiming:
         return self.timing or LinkTiming.for_format(self.fmt)
@@ -129,6 +132,8 @@ def run_lockstep(
     command(0.02, CommandKind.TAKEOFF)
 
     next_frame = next(schedule)
+    outage: tuple[float, float] | None = None  # (start, end) s, once it happened
+    dropped = 0
     detector_free_s = 0.0  # when the OCU's detector finishes its current frame
     frames = sent = 0
     events: list[tuple[int, str]] = []
@@ -155,6 +160,10 @@ def run_lockstep(
             frames += 1
             if on_frame is not None:
                 on_frame(rendered)
+            if outage is not None and outage[0] <= next_frame.capture_s < outage[1]:
+                dropped += 1  # the deck stalled: this frame never reaches the OCU
+                next_frame = next(schedule)
+                continue
             if detector is None:
                 dets = oracle.from_truth(rendered.boxes, w, h)
             else:
@@ -168,6 +177,9 @@ def run_lockstep(
             _, _, packet = heapq.heappop(inbox)
             app.handle_packet(now_ms, packet)
         app.tick(now_ms)
+        if cfg.outage_s > 0 and outage is None and app.last is not None and app.last.plan.risk > 0:
+            outage = (now_s, now_s + cfg.outage_s)
+            events.append((now_ms, "DECK_OUTAGE"))
         drone.check(footprints, sc.room)
         min_clear = min(min_clear, drone.clearance(footprints))
         if sm.event_count != seen_events:
