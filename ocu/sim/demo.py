@@ -19,6 +19,7 @@ from pathlib import Path
 from typing import Any
 
 from ocu.cpx import Frame, FrameFormat
+from ocu.crtp_udp import Impairment
 from ocu.detector import Detector
 from ocu.mission import MissionTimeouts
 from ocu.server import DroneSpec, FlightReport, fly
@@ -66,11 +67,14 @@ async def run_demo(
     name: str = "demo",
     timeouts: MissionTimeouts | None = None,
     firmware: Path | None = None,
+    radio_loss: float = 0.0,
 ) -> DemoResult:
     """Flies the scenario with the simulator and the OCU in this process.
     ``margin_px``: the planner's box inflation (None: the paper's 20 px).
     ``firmware``: a ``cf2`` (ocu.sim.fil.build) to fly the real firmware in the
-    loop instead of the kinematic drone; its console goes to the run folder."""
+    loop instead of the kinematic drone; its console goes to the run folder.
+    ``radio_loss``: the kinematic drone's radio loses this fraction of the
+    packets each way (seeded)."""
     planner = {"k_vel": k_vel}
     if margin_px is not None:
         planner["margin_px"] = margin_px
@@ -81,6 +85,8 @@ async def run_demo(
         radio_port=0,
         seed=seed,
         planner=planner,
+        uplink=Impairment(loss=radio_loss, seed=seed * 2 + 11),
+        downlink=Impairment(loss=radio_loss, seed=seed * 2 + 12),
     )
     with RunLog.create(runs_root, name) as runlog:
         backend = None
