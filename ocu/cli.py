@@ -332,14 +332,16 @@ def _cmd_sim(args: argparse.Namespace) -> int:
         print(f"  radio (cflib):          {runtime.radio_uri}")
         print(f"fly it: nanonav fly --deck {host}:{port} --radio {runtime.radio_uri}")
         try:
+            reported = False  # once per flight, not every second
             while True:
                 await asyncio.sleep(1.0)
-                if runtime.finished:
+                if runtime.finished and not reported:
                     o = runtime.outcome()
                     print(
                         f"flight over: reached {o.reached_final}, collided {o.collided}, "
                         f"path {o.path_length_m:.2f} m (the simulator keeps serving)"
                     )
+                reported = runtime.finished
         finally:
             await runtime.stop()
 
@@ -347,6 +349,9 @@ def _cmd_sim(args: argparse.Namespace) -> int:
         asyncio.run(serve())
     except KeyboardInterrupt:
         print("simulator stopped")
+    except OSError as exc:  # a port in use, an address not on this machine
+        print(f"nanonav sim: cannot serve on {args.host}: {exc}")
+        return 1
     return 0
 
 

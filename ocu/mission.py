@@ -432,10 +432,20 @@ class Mission:
             result.completed = True
         except BaseException as exc:  # Ctrl-C (CancelledError) included: land first
             result.aborted = str(exc) or type(exc).__name__
-            log.error("drone %d: mission aborted: %s; landing", self.drone_id, result.aborted)
+            # A cancellation is the operator's stop (Ctrl-C, SIGTERM: its
+            # message says which), not a fault of the drone or the OCU.
+            stopped = isinstance(exc, asyncio.CancelledError)
+            log.log(
+                logging.WARNING if stopped else logging.ERROR,
+                "drone %d: mission aborted: %s; landing",
+                self.drone_id,
+                result.aborted,
+            )
             if self.runlog:
                 self.runlog.event(
-                    EventKind.ERROR, f"mission aborted: {result.aborted}", self.drone_id
+                    EventKind.EVENT if stopped else EventKind.ERROR,
+                    f"mission aborted: {result.aborted}",
+                    self.drone_id,
                 )
             await asyncio.shield(self.land())
             if not isinstance(exc, MissionError):

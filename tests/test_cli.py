@@ -204,3 +204,16 @@ async def test_sigterm_lands_the_drone_and_writes_the_summary(tmp_path):
     messages = [e["message"] for e in events]
     assert "mission aborted: operator stop (SIGTERM)" in messages
     assert "stop" in messages  # the STOP command went out
+
+
+def test_sim_on_a_port_in_use_is_a_one_line_error(capsys):
+    import socket
+
+    with socket.socket() as busy:
+        busy.bind(("127.0.0.1", 0))
+        busy.listen()
+        port = busy.getsockname()[1]
+        status = main(["sim", "--deck-port", str(port), "--radio-port", "0"])
+    out = capsys.readouterr().out.strip().splitlines()
+    assert status == 1
+    assert out[-1].startswith("nanonav sim: cannot serve on 127.0.0.1") and "Traceback" not in out

@@ -72,7 +72,7 @@ async def test_commands_get_through_a_lossy_link():
     assert link.stats.lost > 0  # the loss really happened
 
 
-async def test_cancelling_the_mission_lands_the_drone():
+async def test_cancelling_the_mission_lands_the_drone(caplog):
     async with drone_and_ocu() as (app, link, _):
         perception = asyncio.get_running_loop().create_task(perceive_nothing(link))
         mission = Mission(link, [(5.0, 0.0)], timeouts=FAST)
@@ -80,12 +80,16 @@ async def test_cancelling_the_mission_lands_the_drone():
         while app.sm.state != State.READY:
             await asyncio.sleep(0.02)
         await asyncio.sleep(0.3)
-        task.cancel()  # what Ctrl-C does to the main task
+        task.cancel("operator stop (Ctrl-C)")  # what Ctrl-C does to the main task
         with pytest.raises(asyncio.CancelledError):
             await task
         perception.cancel()
         assert app.sm.state == State.GROUND  # landed before the cancellation finished
         assert app.airframe.z < 0.06
+    # The operator's stop is said as such, and is no error.
+    aborted = [r for r in caplog.records if "mission aborted" in r.getMessage()]
+    assert aborted and "operator stop (Ctrl-C)" in aborted[0].getMessage()
+    assert aborted[0].levelname == "WARNING"
 
 
 async def test_a_refused_plan_aborts_on_the_ground():
