@@ -186,7 +186,7 @@ def test_flow_drift_matches_the_kinematic_simulator_s() -> None:
     drift = FlowDrift(params, start=(0.0, 0.0, 0.0), seed=7)
     kinematic = SimDrone(params, seed=7)
     # Same seed, same per-flight errors as SimDrone.
-    assert drift._model.est == kinematic.est
+    assert drift.est == kinematic.est
     for i in range(1, 201):  # 2 m along x in 1 cm steps
         drift.update(0.01 * i, 0.0, 0.005)
     ex, ey = drift.estimate_xy(2.0, 0.0)

@@ -221,6 +221,39 @@ def room_contains(room: Any, x: float, y: float) -> bool:
     return xmin <= x <= xmax and ymin <= y <= ymax
 
 
+def draw_flight_errors(
+    params: DroneParams, rng: random.Random, x: float, y: float
+) -> EstimateState:
+    """The estimate at the start pose, with this flight's odometry scale,
+    misalignment and yaw-gyro bias drawn from rng (none without drift)."""
+    est = EstimateState(x=x, y=y)
+    if params.drift:
+        lo, hi = params.yaw_bias_dpm
+        sign = 1.0 if rng.random() < 0.5 else -1.0
+        est.scale = 1.0 + rng.gauss(0.0, params.odometry_scale_sd)
+        est.heading_offset = rng.gauss(0.0, params.heading_offset_sd_deg)
+        est.yaw_bias_dps = sign * rng.uniform(lo, hi) / 60.0
+    return est
+
+
+def flow_odometry_step(
+    est: EstimateState, params: DroneParams, rng: random.Random, dx: float, dy: float, dt: float
+) -> None:
+    """Flow odometry: the true displacement (dx, dy), seen in the body frame,
+    is put back into the estimate's frame with the estimated yaw (plus a fixed
+    misalignment) and the per-flight scale, plus a random walk whose variance
+    grows with the distance; the yaw integrates a biased gyro."""
+    est.yaw_err += est.yaw_bias_dps * dt + params.yaw_walk * math.sqrt(dt) * rng.gauss(0.0, 1.0)
+    ds = math.hypot(dx, dy)
+    if ds == 0.0:
+        return
+    rot = math.radians(est.yaw_err + est.heading_offset)
+    c, sn = math.cos(rot), math.sin(rot)
+    walk = params.pos_walk * math.sqrt(ds)
+    est.x += est.scale * (c * dx - sn * dy) + walk * rng.gauss(0.0, 1.0)
+    est.y += est.scale * (sn * dx + c * dy) + walk * rng.gauss(0.0, 1.0)
+
+
 Stage = Callable[[float], None]
 
 
@@ -239,13 +272,7 @@ class SimDrone:
             raise ValueError(f"start must be finite (x, y, yaw_deg), got {start}")
         self.state = DroneState(x=x0, y=y0, yaw=yaw0)
         self._rng = random.Random(seed)
-        self.est = EstimateState(x=x0, y=y0)
-        if p.drift:
-            lo, hi = p.yaw_bias_dpm
-            sign = 1.0 if self._rng.random() < 0.5 else -1.0
-            self.est.scale = 1.0 + self._rng.gauss(0.0, p.odometry_scale_sd)
-            self.est.heading_offset = self._rng.gauss(0.0, p.heading_offset_sd_deg)
-            self.est.yaw_bias_dps = sign * self._rng.uniform(lo, hi) / 60.0
+        self.est = draw_flight_errors(p, self._rng, x0, y0)
         self.t = 0.0  # s, simulated time (sum of apply()'s dt)
         self.distance_flown = 0.0  # m, true horizontal path length
         self.crashed = False
@@ -447,21 +474,7 @@ class SimDrone:
         self.est.x, self.est.y = self.state.x, self.state.y
 
     def _estimate_with_drift(self, dt: float) -> None:
-        """Flow odometry: the true displacement, seen in the body frame, is put
-        back into the estimate's frame with the estimated yaw (plus a fixed
-        misalignment) and the per-flight scale, plus a random walk whose
-        variance grows with the distance; the yaw integrates a biased gyro."""
-        e, p, rng = self.est, self.params, self._rng
-        e.yaw_err += e.yaw_bias_dps * dt + p.yaw_walk * math.sqrt(dt) * rng.gauss(0.0, 1.0)
-        dx, dy = self._step_dx, self._step_dy
-        ds = math.hypot(dx, dy)
-        if ds == 0.0:
-            return
-        rot = math.radians(e.yaw_err + e.heading_offset)
-        c, sn = math.cos(rot), math.sin(rot)
-        walk = p.pos_walk * math.sqrt(ds)
-        e.x += e.scale * (c * dx - sn * dy) + walk * rng.gauss(0.0, 1.0)
-        e.y += e.scale * (sn * dx + c * dy) + walk * rng.gauss(0.0, 1.0)
+        flow_odometry_step(self.est, self.params, self._rng, self._step_dx, self._step_dy, dt)
 
     def _record(self, dt: float) -> None:
         self.t += dt
@@ -483,6 +496,8 @@ __all__ = [
     "HistorySample",
     "SimDrone",
     "TruthPose",
+    "draw_flight_errors",
+    "flow_odometry_step",
     "room_contains",
     "signed_distance",
     "wrap_deg",

@@ -35,10 +35,19 @@ the same model (ocu.sim.drone.SimDrone).
 from __future__ import annotations
 
 import math
+import random
 from dataclasses import dataclass, field
 
 from ocu.firmware import Pose
-from ocu.sim.drone import GRAVITY, GROUND_EPS, DroneParams, SimDrone, TruthPose, wrap_deg
+from ocu.sim.drone import (
+    GRAVITY,
+    GROUND_EPS,
+    DroneParams,
+    TruthPose,
+    draw_flight_errors,
+    flow_odometry_step,
+    wrap_deg,
+)
 
 # Rotor layout in the body frame: (x, y) in m and spin seen from above
 # (+1 counter-clockwise, -1 clockwise), in motor order m1..m4.
@@ -341,10 +350,10 @@ class FlowDrift:
     """The flow deck's drift, applied to the pose the firmware is given.
 
     The model and its parameters are the kinematic simulator's (DroneParams's
-    drift fields, SimDrone's per-flight scale, misalignment and gyro bias drawn
-    from the seed, and its odometry step): a SimDrone is kept as the holder of
-    that estimate, fed with the rigid body's true displacement. So one seed
-    gives the same per-flight errors in both simulators.
+    drift fields; `draw_flight_errors` and `flow_odometry_step` of
+    ocu.sim.drone), fed with the rigid body's true displacement, and the random
+    stream is seeded as SimDrone's: one seed gives the same per-flight errors
+    in both simulators.
     """
 
     def __init__(
@@ -354,7 +363,8 @@ class FlowDrift:
         seed: int = 0,
     ) -> None:
         self.params = params or DroneParams()
-        self._model = SimDrone(self.params, start=start, seed=seed)
+        self._rng = random.Random(seed)
+        self.est = draw_flight_errors(self.params, self._rng, float(start[0]), float(start[1]))
         self._last_xy = (float(start[0]), float(start[1]))
 
     def update(self, x: float, y: float, dt: float) -> None:
@@ -363,21 +373,17 @@ class FlowDrift:
         self._last_xy = (x, y)
         if not self.params.drift:
             return
-        model = self._model
-        # SimDrone's odometry stage reads the step's true displacement from these.
-        model._step_dx, model._step_dy = x - lx, y - ly
-        model._estimate_with_drift(dt)
+        flow_odometry_step(self.est, self.params, self._rng, x - lx, y - ly, dt)
 
     @property
     def yaw_error_deg(self) -> float:
-        return self._model.est.yaw_err if self.params.drift else 0.0
+        return self.est.yaw_err if self.params.drift else 0.0
 
     def estimate_xy(self, x: float, y: float) -> tuple[float, float]:
         """The drifted horizontal position (the truth when drift is off)."""
         if not self.params.drift:
             return x, y
-        est = self._model.est
-        return est.x, est.y
+        return self.est.x, self.est.y
 
     def external_pose(
         self, body: RigidBody
