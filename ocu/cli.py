@@ -408,6 +408,68 @@ def _cmd_experiment(args: argparse.Namespace) -> int:
     return 0
 
 
+def _cmd_bench(args: argparse.Namespace) -> int:
+    import os
+    import time
+
+    from tqdm import tqdm
+
+    from ocu.detector import DetectorError
+    from ocu.sim import bench
+    from ocu.sim.oracle import OracleErrors
+    from ocu.sim.world import ScenarioError, load_scenario
+
+    if args.list:
+        for fam in bench.FAMILIES.values():
+            print(f"{fam.name:8s} {fam.summary}")
+        return 0
+    if args.planner not in bench.PLANNERS:
+        print(
+            f"nanonav bench: unknown planner {args.planner!r} (known: {', '.join(bench.PLANNERS)})"
+        )
+        return 2
+    unknown = [f for f in args.family or [] if f not in bench.FAMILIES]
+    if unknown:
+        print(f"nanonav bench: unknown family {unknown[0]!r} (known: {', '.join(bench.FAMILIES)})")
+        return 2
+    try:
+        errors = OracleErrors(box_noise_px=args.oracle_noise, miss_rate=args.oracle_miss)
+        cfg = bench.BenchConfig(
+            detector=args.detector,
+            oracle=errors,
+            fmt=_format(args.format),
+            k_vel=args.k_vel,
+            margin_px=args.margin_px,
+            planner=args.planner,
+        )
+        bench.make_detector(args.detector)  # a bad model fails here, not in every worker
+        families = args.family or ([] if args.scenario else list(bench.FAMILIES))
+        jobs = bench.family_jobs(families, args.runs, args.seed) + bench.scenario_jobs(
+            [load_scenario(s) for s in args.scenario or []], args.runs, args.seed
+        )
+    except (OSError, ValueError, DetectorError, ScenarioError) as exc:
+        print(f"nanonav bench: {one_line(exc)}")
+        return 2
+    workers = args.jobs or os.cpu_count() or 1
+    t0 = time.perf_counter()
+    with tqdm(total=len(jobs), desc=f"bench ({args.detector})", unit="flight") as bar:
+        records = bench.run_bench(jobs, cfg, workers, on_record=lambda r: bar.update(1))
+    wall = time.perf_counter() - t0
+    table = bench.format_table(
+        records,
+        f"Navigation benchmark, planner {args.planner}, {args.detector} detector, "
+        f"{args.format.upper()} timing, k_vel {args.k_vel:g}, margin {args.margin_px:g} px, "
+        f"{args.runs} seeds from {args.seed}: {len(records)} flights in {wall:.1f} s "
+        f"({workers} processes)",
+    )
+    print(table)
+    path = bench.save(records, args.out)
+    (args.out / "table.md").write_text(table + "\n")
+    plots = bench.plot(records, jobs, args.out)
+    print(f"results: {path}, {args.out / 'table.md'}, " + ", ".join(map(str, plots)))
+    return 0
+
+
 def _cmd_dataset(args: argparse.Namespace) -> int:
     from ocu.sim import dataset
 
@@ -620,6 +682,50 @@ def build_parser() -> argparse.ArgumentParser:
         "--out", type=Path, default=Path("runs/experiment-paper"), help="results folder"
     )
     exp.set_defaults(func=_cmd_experiment)
+
+    bn = sub.add_parser(
+        "bench",
+        help="the navigation benchmark: seeded scenario families flown in lockstep",
+        description=textwrap.fill(
+            "Generates scenarios of each family from seeds (see --list) and flies them in "
+            "the deterministic lockstep simulator, spread over processes; prints outcomes "
+            "per family and writes results.json (one record per flight), table.md and plots.",
+            width=78,
+        ),
+    )
+    bn.add_argument(
+        "--scenario",
+        action="append",
+        help="also fly this scenario name or JSON file (repeatable; alone: no families)",
+    )
+    bn.add_argument("--family", action="append", help="a family to fly (repeatable; default: all)")
+    bn.add_argument(
+        "--planner", default="paper", help="the planner: 'paper' (the onboard C's; the only one)"
+    )
+    bn.add_argument(
+        "--detector",
+        default="oracle",
+        help="'oracle' (the renderer's truth, default), 'model' (the shipped ONNX model), "
+        "or an ONNX model file",
+    )
+    bn.add_argument("--oracle-noise", type=float, default=0.0, help="oracle box jitter, px")
+    bn.add_argument("--oracle-miss", type=float, default=0.0, help="oracle miss rate, 0..1")
+    bn.add_argument("--format", choices=["raw", "jpeg"], default="raw", help="link timing")
+    bn.add_argument("--k-vel", type=float, default=1.5, help="repulsion strength (1.5)")
+    bn.add_argument(
+        "--margin-px",
+        type=_margin,
+        default=paper_margin_px,
+        help=f"the planner's box inflation on each side, px ({paper_margin_px:g}, the paper's)",
+    )
+    bn.add_argument("--runs", type=positive_int, default=20, help="seeds per family (20)")
+    bn.add_argument("--seed", type=int, default=0, help="first seed (0)")
+    bn.add_argument(
+        "--jobs", type=positive_int, default=None, help="worker processes (the CPU count)"
+    )
+    bn.add_argument("--out", type=Path, default=Path("runs/bench"), help="results folder")
+    bn.add_argument("--list", action="store_true", help="list the families and exit")
+    bn.set_defaults(func=_cmd_bench)
 
     ds = sub.add_parser(
         "dataset",

@@ -1,0 +1,691 @@
+"""The navigation benchmark: scenario families generated from a seed, flown in lockstep.
+
+A family is a pure function `family(seed) -> Scenario`: the same seed gives the
+same scenario on any machine (the draws come from `random.Random` seeded with
+a string, which does not depend on the process's hash seed). Every candidate
+is checked by `layout_problems` (waypoints inside the room, the start and the
+waypoints at least `WAYPOINT_CLEARANCE_M` from every obstacle and piece of
+clutter, and a free path from the start through every waypoint on a coarse
+occupancy grid); an invalid one is drawn again from the next sub-seed.
+
+`run_bench` flies a list of `Job`s (a scenario and a seed) with one `BenchConfig`,
+spread over worker processes ("spawn": each builds its own detector), and
+returns one `FlightRecord` per flight, in the jobs' order. A flight is
+deterministic for its config and seed, whichever process flies it.
+"""
+
+from __future__ import annotations
+
+import math
+import os
+import random
+import statistics
+from collections import deque
+from collections.abc import Callable, Sequence
+from concurrent.futures import ProcessPoolExecutor
+from dataclasses import asdict, dataclass, replace
+from multiprocessing import get_context
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from ocu.cpx import FrameFormat
+from ocu.detector import Detector
+from ocu.protocol import ObstacleClass
+from ocu.sim.lockstep import RunConfig, run_lockstep
+from ocu.sim.oracle import PERFECT, OracleErrors
+from ocu.sim.world import (
+    DRONE_RADIUS,
+    OBSTACLE_CLASSES,
+    OBSTACLE_SIZES,
+    PAPER_A,
+    PAPER_B,
+    PAPER_ROOM,
+    Box,
+    Footprint,
+    Lighting,
+    Obstacle,
+    Room,
+    Scenario,
+    ScenarioError,
+    paper_clutter,
+)
+
+__all__ = [
+    "FAMILIES",
+    "OUTCOMES",
+    "PLANNERS",
+    "BenchConfig",
+    "Family",
+    "FlightRecord",
+    "Job",
+    "family_jobs",
+    "layout_problems",
+    "run_bench",
+    "scenario_jobs",
+]
+
+#: m, how far the start and the waypoints stay from any obstacle or clutter.
+WAYPOINT_CLEARANCE_M = 0.3
+#: m, the occupancy grid's cell and how far its free cells stay from anything solid.
+GRID_CELL_M = 0.05
+GRID_INFLATION_M = DRONE_RADIUS + 0.1
+#: Candidates tried before a family gives up on a seed (none needs more than a few).
+MAX_ATTEMPTS = 200
+
+PLANNERS = ("paper",)  # the onboard C planner; another mode comes later
+OUTCOMES = ("success", "collision", "crash", "timeout")
+
+
+# -- validation ------------------------------------------------------------------------
+
+
+def _signed_distance(fp: Footprint, x: np.ndarray, y: np.ndarray) -> np.ndarray:
+    """Footprint.signed_distance over arrays of points."""
+    c, s = math.cos(math.radians(fp.yaw_deg)), math.sin(math.radians(fp.yaw_deg))
+    dx, dy = x - fp.cx, y - fp.cy
+    qx = np.abs(c * dx + s * dy) - fp.sx / 2
+    qy = np.abs(-s * dx + c * dy) - fp.sy / 2
+    outside = np.hypot(np.maximum(qx, 0.0), np.maximum(qy, 0.0))
+    return outside + np.minimum(np.maximum(qx, qy), 0.0)
+
+
+def free_grid(sc: Scenario, inflation: float = GRID_INFLATION_M) -> tuple[np.ndarray, np.ndarray]:
+    """(free (ny, nx) bool, and the cells' centres as (2, ny, nx) x, y), m: a cell is
+    free when its centre is more than `inflation` from every wall, obstacle and clutter."""
+    r = sc.room
+    xs = np.arange(r.x_min + GRID_CELL_M / 2, r.x_max, GRID_CELL_M)
+    ys = np.arange(r.y_min + GRID_CELL_M / 2, r.y_max, GRID_CELL_M)
+    gx, gy = np.meshgrid(xs, ys)
+    free = (
+        (gx - r.x_min > inflation)
+        & (r.x_max - gx > inflation)
+        & (gy - r.y_min > inflation)
+        & (r.y_max - gy > inflation)
+    )
+    for fp in sc.footprints() + sc.distractor_footprints():
+        free &= _signed_distance(fp, gx, gy) > inflation
+    return free, np.stack([gx, gy])
+
+
+def _cell(sc: Scenario, x: float, y: float, shape: tuple[int, int]) -> tuple[int, int]:
+    i = int((y - sc.room.y_min) / GRID_CELL_M)
+    j = int((x - sc.room.x_min) / GRID_CELL_M)
+    return min(max(i, 0), shape[0] - 1), min(max(j, 0), shape[1] - 1)
+
+
+def path_exists(sc: Scenario, inflation: float = GRID_INFLATION_M) -> bool:
+    """Whether the start and every waypoint lie in one free region of the grid (BFS)."""
+    free, _ = free_grid(sc, inflation)
+    start = _cell(sc, sc.start[0], sc.start[1], free.shape)
+    if not free[start]:
+        return False
+    seen = np.zeros_like(free)
+    seen[start] = True
+    queue = deque([start])
+    ny, nx = free.shape
+    while queue:
+        i, j = queue.popleft()
+        for a, b in ((i + 1, j), (i - 1, j), (i, j + 1), (i, j - 1)):
+            if 0 <= a < ny and 0 <= b < nx and free[a, b] and not seen[a, b]:
+                seen[a, b] = True
+                queue.append((a, b))
+    return all(seen[_cell(sc, x, y, free.shape)] for x, y in sc.waypoints)
+
+
+def layout_problems(sc: Scenario) -> list[str]:
+    """Why a generated scenario cannot be flown (empty when it can): world.py's own
+    checks with WAYPOINT_CLEARANCE_M, then a free path through the waypoints."""
+    out = sc.problems(margin=WAYPOINT_CLEARANCE_M)
+    if not out and not path_exists(sc):
+        out.append(
+            f"no free path from the start through the waypoints "
+            f"(grid {GRID_CELL_M} m, clearance {GRID_INFLATION_M:.3f} m)"
+        )
+    return out
+
+
+# -- families --------------------------------------------------------------------------
+
+Draw = Callable[[random.Random, str, int], Scenario]
+
+
+def _generate(name: str, seed: int, draw: Draw) -> Scenario:
+    """The first valid candidate of `draw`, sub-seeds 0, 1, ... of (name, seed)."""
+    for attempt in range(MAX_ATTEMPTS):
+        rng = random.Random(f"nanonav-bench:{name}:{seed}:{attempt}")
+        sc = draw(rng, f"{name}-{seed}", seed)
+        if not layout_problems(sc):
+            return sc
+    raise ScenarioError(f"family {name}: no valid scenario for seed {seed} in {MAX_ATTEMPTS}")
+
+
+def _cls(rng: random.Random, classes: Sequence[ObstacleClass] = OBSTACLE_CLASSES) -> ObstacleClass:
+    return classes[rng.randrange(len(classes))]
+
+
+def _shade(rng: random.Random) -> float:
+    return round(rng.uniform(0.4, 0.7), 3)
+
+
+def _r(v: float) -> float:
+    return round(v, 3)
+
+
+def _lighting(rng: random.Random) -> Lighting:
+    return Lighting(
+        ambient=_r(rng.uniform(0.4, 0.5)),
+        key_dir=(_r(rng.uniform(-0.4, 0.4)), _r(rng.uniform(-0.4, 0.4)), 0.9),
+        key_intensity=_r(rng.uniform(0.45, 0.6)),
+    )
+
+
+def _room_for(x_end: float) -> Room:
+    """The paper's room, made longer when the flight goes further than B."""
+    return replace(PAPER_ROOM, x_max=max(PAPER_ROOM.x_max, round(x_end + 1.5, 2)))
+
+
+def _scenario(
+    name: str,
+    seed: int,
+    rng: random.Random,
+    obstacles: Sequence[Obstacle],
+    waypoints: Sequence[tuple[float, float]],
+    room: Room,
+    start: tuple[float, float, float] = (*PAPER_A, 0.0),
+    clutter: bool | Sequence[Box] = True,
+) -> Scenario:
+    if clutter is True:
+        clutter = paper_clutter(room)
+    return Scenario(
+        name=name,
+        start=start,
+        waypoints=tuple((_r(x), _r(y)) for x, y in waypoints),
+        obstacles=tuple(obstacles),
+        room=room,
+        distractors=tuple(clutter or ()),
+        lighting=_lighting(rng),
+        seed=seed,
+    )
+
+
+def _side_clutter(room: Room) -> list[Box]:
+    """The paper's clutter pieces that stand along the side walls (y_min, y_max) of
+    `room`, inside it and clear of each other: a room too small for all of it."""
+    kept: list[Box] = []
+    for b in paper_clutter(room):
+        fp = b.footprint()
+        side = min(fp.cy - room.y_min, room.y_max - fp.cy) < 0.6
+        if (
+            side
+            and room.contains_footprint(fp)
+            and not any(fp.overlaps(k.footprint()) for k in kept)
+        ):
+            kept.append(b)
+    return kept
+
+
+def head_on(seed: int) -> Scenario:
+    """The paper's flight A = (0, 0) -> B = (4, 0) in its room with clutter: one obstacle
+    of a random class (cube, short, large, column) centred on the A-B line at
+    x in [1.5, 2.5] m, yaw in [-20, 20] deg, shade in [0.4, 0.7]."""
+
+    def draw(rng: random.Random, name: str, seed: int) -> Scenario:
+        o = Obstacle(0, _cls(rng), _r(rng.uniform(1.5, 2.5)), 0.0, _r(rng.uniform(-20, 20)))
+        o = replace(o, shade=_shade(rng))
+        return _scenario(name, seed, rng, [o], [PAPER_B], PAPER_ROOM)
+
+    return _generate("head-on", seed, draw)
+
+
+def offset(seed: int) -> Scenario:
+    """As head-on, the obstacle's centre 0-0.4 m off the A-B line on either side
+    (x in [1.5, 2.5] m, yaw in [-20, 20] deg)."""
+
+    def draw(rng: random.Random, name: str, seed: int) -> Scenario:
+        y = rng.uniform(0.0, 0.4) * rng.choice((-1.0, 1.0))
+        o = Obstacle(0, _cls(rng), _r(rng.uniform(1.5, 2.5)), _r(y), _r(rng.uniform(-20, 20)))
+        return _scenario(name, seed, rng, [replace(o, shade=_shade(rng))], [PAPER_B], PAPER_ROOM)
+
+    return _generate("offset", seed, draw)
+
+
+def row(seed: int) -> Scenario:
+    """Two or three obstacles of random classes in a row along the line from A = (0, 0)
+    heading +x: the first at x in [1.2, 1.6] m, each next 1-1.5 m further, each
+    0-0.3 m off the line (either side), yaw in [-15, 15] deg; the goal 1.2-1.8 m
+    past the last, on the line; the paper's room, longer when needed, with clutter."""
+
+    def draw(rng: random.Random, name: str, seed: int) -> Scenario:
+        n = rng.choice((2, 3))
+        x = rng.uniform(1.2, 1.6)
+        obstacles = []
+        for i in range(n):
+            if i:
+                x += rng.uniform(1.0, 1.5)
+            o = Obstacle(i, _cls(rng), _r(x), _r(rng.uniform(-0.3, 0.3)), _r(rng.uniform(-15, 15)))
+            obstacles.append(replace(o, shade=_shade(rng)))
+        goal = (x + rng.uniform(1.2, 1.8), 0.0)
+        return _scenario(name, seed, rng, obstacles, [goal], _room_for(goal[0]))
+
+    return _generate("row", seed, draw)
+
+
+def wall(seed: int) -> Scenario:
+    """A = (0, 0) -> B = (4, 0) past one obstacle of a random class at x in [1.5, 2.5] m,
+    0-0.2 m off the line, yaw in [-15, 15] deg, between bare walls (no clutter):
+    half the seeds (by a draw) in a corridor 1.5-2 m wide centred 0-0.2 m off the
+    line, the others in a wide room whose right wall (y_min) is 0.7-1.1 m from
+    the line."""
+
+    def draw(rng: random.Random, name: str, seed: int) -> Scenario:
+        o = Obstacle(
+            0,
+            _cls(rng),
+            _r(rng.uniform(1.5, 2.5)),
+            _r(rng.uniform(-0.2, 0.2)),
+            _r(rng.uniform(-15, 15)),
+        )
+        if rng.random() < 0.5:
+            width, centre = rng.uniform(1.5, 2.0), rng.uniform(-0.2, 0.2)
+            room = replace(PAPER_ROOM, y_min=_r(centre - width / 2), y_max=_r(centre + width / 2))
+        else:
+            d = rng.uniform(0.7, 1.1)
+            room = replace(PAPER_ROOM, y_min=_r(-d), y_max=_r(5.0 - d))
+        o = replace(o, shade=_shade(rng))
+        return _scenario(name, seed, rng, [o], [PAPER_B], room, clutter=False)
+
+    return _generate("wall", seed, draw)
+
+
+def field(seed: int) -> Scenario:
+    """A 6 x 4 m room (x in [-1, 5], y in [-2, 2]) with the paper's clutter that fits
+    along its side walls and 3-6 obstacles of random classes, centres in x [0.6, 4.2]
+    and y [-1.2, 1.2] m, yaw in [0, 90] deg; the start at x -0.4, y in [-1, 1] m,
+    heading the first of
+    2-4 waypoints, each in x [-0.3, 4.3] and y [-1.1, 1.1] m and at least 1.2 m from
+    the previous point."""
+
+    def draw(rng: random.Random, name: str, seed: int) -> Scenario:
+        room = Room(-1.0, 5.0, -2.0, 2.0, 2.5)
+        obstacles: list[Obstacle] = []
+        for i in range(rng.randint(3, 6)):
+            o = Obstacle(
+                i,
+                _cls(rng),
+                _r(rng.uniform(0.6, 4.2)),
+                _r(rng.uniform(-1.2, 1.2)),
+                _r(rng.uniform(0.0, 90.0)),
+            )
+            obstacles.append(replace(o, shade=_shade(rng)))
+        sx, sy = -0.4, _r(rng.uniform(-1.0, 1.0))
+        points: list[tuple[float, float]] = [(sx, sy)]
+        for _ in range(rng.randint(2, 4)):
+            while True:
+                p = (rng.uniform(-0.3, 4.3), rng.uniform(-1.1, 1.1))
+                if math.dist(p, points[-1]) >= 1.2:
+                    break
+            points.append(p)
+        yaw = math.degrees(math.atan2(points[1][1] - sy, points[1][0] - sx))
+        return _scenario(
+            name,
+            seed,
+            rng,
+            obstacles,
+            points[1:],
+            room,
+            start=(sx, sy, _r(yaw)),
+            clutter=_side_clutter(room),
+        )
+
+    return _generate("field", seed, draw)
+
+
+def gap(seed: int) -> Scenario:
+    """A = (0, 0) -> B = (4, 0) through a gap between two obstacles (cube, short or
+    column, yaw 0) at x in [1.8, 2.2] m, side by side across the line: the gap is
+    2 * DRONE_RADIUS + 0.3 m plus 0.02-0.1 m wide, its centre 0-0.15 m off the line;
+    the paper's room with clutter."""
+
+    def draw(rng: random.Random, name: str, seed: int) -> Scenario:
+        x = _r(rng.uniform(1.8, 2.2))
+        width = 2 * DRONE_RADIUS + 0.3 + rng.uniform(0.02, 0.1)
+        centre = rng.uniform(-0.15, 0.15)
+        narrow = (ObstacleClass.CUBE, ObstacleClass.SHORT, ObstacleClass.COLUMN)
+        a, b = _cls(rng, narrow), _cls(rng, narrow)
+        half = width / 2 + OBSTACLE_SIZES[a][1] / 2
+        left = Obstacle(0, a, x, _r(centre + half), 0.0, _shade(rng))
+        half = width / 2 + OBSTACLE_SIZES[b][1] / 2
+        right = Obstacle(1, b, x, _r(centre - half), 0.0, _shade(rng))
+        return _scenario(name, seed, rng, [left, right], [PAPER_B], PAPER_ROOM)
+
+    return _generate("gap", seed, draw)
+
+
+def behind(seed: int) -> Scenario:
+    """From A = (0, 0) heading +x: one obstacle of a random class at x in [1.5, 2.2] m,
+    0-0.1 m off the line, yaw in [-15, 15] deg; the first waypoint 0.6-1 m behind its
+    far face, 0-0.1 m off the line; the last waypoint 1-1.5 m further, 0-0.5 m off
+    the line; the paper's room, longer when needed, with clutter."""
+
+    def draw(rng: random.Random, name: str, seed: int) -> Scenario:
+        cls = _cls(rng)
+        x = rng.uniform(1.5, 2.2)
+        o = Obstacle(0, cls, _r(x), _r(rng.uniform(-0.1, 0.1)), _r(rng.uniform(-15, 15)))
+        w1 = (x + OBSTACLE_SIZES[cls][0] / 2 + rng.uniform(0.6, 1.0), rng.uniform(-0.1, 0.1))
+        w2 = (w1[0] + rng.uniform(1.0, 1.5), rng.uniform(-0.5, 0.5))
+        room = _room_for(w2[0])
+        return _scenario(name, seed, rng, [replace(o, shade=_shade(rng))], [w1, w2], room)
+
+    return _generate("behind", seed, draw)
+
+
+@dataclass(frozen=True)
+class Family:
+    name: str
+    summary: str  # one line, for --list
+    build: Callable[[int], Scenario]
+
+
+FAMILIES: dict[str, Family] = {
+    f.name: f
+    for f in (
+        Family("head-on", "the paper's obstacle (any class) on the A-B line, 1.5-2.5 m", head_on),
+        Family("offset", "one obstacle 0-0.4 m off the A-B line, either side", offset),
+        Family("row", "two or three obstacles in a row along the path, 1-1.5 m apart", row),
+        Family("wall", "one obstacle in a 1.5-2 m corridor or near a bare wall", wall),
+        Family("field", "3-6 obstacles in a 6 x 4 m room, 2-4 waypoints", field),
+        Family("gap", "two obstacles with a gap just wide enough across the line", gap),
+        Family("behind", "a waypoint 0.6-1 m behind an obstacle, then one beyond", behind),
+    )
+}
+
+
+# -- flights ---------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class BenchConfig:
+    """What every flight of a bench run shares."""
+
+    detector: str = "oracle"  # 'oracle', 'model' (the shipped ONNX model) or an ONNX file
+    oracle: OracleErrors = PERFECT  # the oracle's errors (with detector 'oracle')
+    fmt: FrameFormat = FrameFormat.RAW
+    k_vel: float = 1.5
+    margin_px: float | None = None  # None: the planner's default (the paper's)
+    planner: str = "paper"
+    max_time_s: float = 60.0
+
+    def __post_init__(self) -> None:
+        if self.planner not in PLANNERS:
+            raise ValueError(f"unknown planner {self.planner!r} (known: {', '.join(PLANNERS)})")
+
+
+@dataclass(frozen=True)
+class Job:
+    """One flight to fly: a scenario, the group it is reported in, and a seed."""
+
+    scenario: Scenario
+    family: str  # a family's name, or "scenario" for a named scenario or file
+    seed: int
+
+
+@dataclass(frozen=True)
+class FlightRecord:
+    """One flight, as results.json has it."""
+
+    scenario: str
+    family: str
+    seed: int
+    planner: str
+    detector: str
+    format: str
+    outcome: str  # one of OUTCOMES
+    # s: start command to the final waypoint when reached, else the simulated time flown
+    time_s: float
+    path_m: float  # true horizontal path length
+    closest_m: float | None  # closest approach, drone disc to an obstacle (None: none)
+    final_error_m: float  # true distance to the last waypoint at the end
+    truth_path: list[tuple[float, float]]  # every 10th tick's true (x, y), m
+
+
+def family_jobs(names: Sequence[str], runs: int, seed0: int = 0) -> list[Job]:
+    """Seeds seed0 .. seed0 + runs - 1 of each family; a seed picks both the scenario
+    and the flight's own randomness."""
+    return [Job(FAMILIES[n].build(s), n, s) for n in names for s in range(seed0, seed0 + runs)]
+
+
+def scenario_jobs(scenarios: Sequence[Scenario], runs: int, seed0: int = 0) -> list[Job]:
+    return [Job(sc, "scenario", s) for sc in scenarios for s in range(seed0, seed0 + runs)]
+
+
+def run_config(job: Job, cfg: BenchConfig) -> RunConfig:
+    """The lockstep config of one flight (what a direct run_lockstep would fly)."""
+    planner = () if cfg.margin_px is None else (("margin_px", cfg.margin_px),)
+    return RunConfig(
+        scenario=job.scenario,
+        k_vel=cfg.k_vel,
+        planner=planner,
+        fmt=cfg.fmt,
+        seed=job.seed,
+        oracle=cfg.oracle,
+        max_time_s=cfg.max_time_s,
+    )
+
+
+def make_detector(choice: str) -> Detector | None:
+    """None for the oracle (lockstep builds it from the truth), else an ONNX detector."""
+    if choice == "oracle":
+        return None
+    from ocu.cli import DEFAULT_MODEL
+    from ocu.detector import OnnxDetector
+
+    return OnnxDetector(DEFAULT_MODEL if choice == "model" else Path(choice))
+
+
+def classify(out: Any) -> str:
+    """success, collision (touched an obstacle), crash (e.g. left the room), or timeout."""
+    if out.success:
+        return "success"
+    if out.collided:
+        return "collision"
+    if out.crashed:
+        return "crash"
+    return "timeout"
+
+
+def fly(job: Job, cfg: BenchConfig, detector: Detector | None) -> FlightRecord:
+    out = run_lockstep(run_config(job, cfg), detector)
+    return FlightRecord(
+        scenario=job.scenario.name,
+        family=job.family,
+        seed=job.seed,
+        planner=cfg.planner,
+        detector=cfg.detector if detector is None else detector.name,
+        format=cfg.fmt.name.lower(),
+        outcome=classify(out),
+        time_s=out.completion_ms / 1000 if out.reached else out.sim_s,
+        path_m=out.path_m,
+        closest_m=out.min_clearance_m if math.isfinite(out.min_clearance_m) else None,
+        final_error_m=out.final_error_m,
+        truth_path=[(round(x, 3), round(y, 3)) for x, y in out.truth_path[::10]],
+    )
+
+
+_worker: dict[str, Any] = {}
+
+
+def _init_worker(cfg: BenchConfig) -> None:
+    _worker["cfg"] = cfg
+    _worker["detector"] = make_detector(cfg.detector)
+
+
+def _fly_in_worker(job: Job) -> FlightRecord:
+    return fly(job, _worker["cfg"], _worker["detector"])
+
+
+def run_bench(
+    jobs: Sequence[Job],
+    cfg: BenchConfig,
+    workers: int | None = None,
+    on_record: Callable[[FlightRecord], None] | None = None,
+) -> list[FlightRecord]:
+    """Flies every job; records come back in the jobs' order. workers: processes
+    (None: os.cpu_count()); 1 flies in this process."""
+    workers = max(1, min(workers or os.cpu_count() or 1, len(jobs) or 1))
+    if workers == 1:
+        detector = make_detector(cfg.detector)
+        records = []
+        for job in jobs:
+            records.append(fly(job, cfg, detector))
+            if on_record:
+                on_record(records[-1])
+        return records
+    with ProcessPoolExecutor(
+        max_workers=workers,
+        mp_context=get_context("spawn"),
+        initializer=_init_worker,
+        initargs=(cfg,),
+    ) as pool:
+        futures = [pool.submit(_fly_in_worker, job) for job in jobs]
+        results = []
+        for f in futures:
+            results.append(f.result())
+            if on_record:
+                on_record(results[-1])
+    return results
+
+
+# -- results ---------------------------------------------------------------------------
+
+
+def _groups(records: Sequence[FlightRecord]) -> list[tuple[str, list[FlightRecord]]]:
+    keys: list[str] = []
+    for r in records:
+        key = r.family if r.family != "scenario" else r.scenario
+        if key not in keys:
+            keys.append(key)
+    return [
+        (k, [r for r in records if (r.family if r.family != "scenario" else r.scenario) == k])
+        for k in keys
+    ]
+
+
+def _mean(values: Sequence[float | None]) -> str:
+    vs = [v for v in values if v is not None]
+    return f"{statistics.mean(vs):.2f}" if vs else "-"
+
+
+def format_table(records: Sequence[FlightRecord], title: str = "") -> str:
+    """A Markdown table per family (or named scenario): outcomes, then means of
+    time and path over the successes, and of closest approach and final error over all."""
+    lines = [title, ""] if title else []
+    lines += [
+        "| family | runs | success | collision | crash | timeout | time s | path m "
+        "| closest m | final error m |",
+        "|---|---|---|---|---|---|---|---|---|---|",
+    ]
+    groups = _groups(records)
+    if len(groups) > 1:
+        groups.append(("all", list(records)))
+    for name, rs in groups:
+        ok = [r for r in rs if r.outcome == "success"]
+        counts = [sum(r.outcome == o for r in rs) for o in OUTCOMES]
+        lines.append(
+            f"| {name} | {len(rs)} | {counts[0]} ({100 * counts[0] / len(rs):.0f} %) | "
+            + " | ".join(str(c) for c in counts[1:])
+            + f" | {_mean([r.time_s for r in ok])} | {_mean([r.path_m for r in ok])} "
+            f"| {_mean([r.closest_m for r in rs])} | {_mean([r.final_error_m for r in rs])} |"
+        )
+    return "\n".join(lines)
+
+
+def save(records: Sequence[FlightRecord], folder: Path) -> Path:
+    import json
+
+    folder.mkdir(parents=True, exist_ok=True)
+    path = folder / "results.json"
+    path.write_text(json.dumps([asdict(r) for r in records], indent=1))
+    return path
+
+
+_COLOURS = {"success": "tab:green", "collision": "tab:red", "crash": "tab:purple"}
+_MAX_PANELS = 12
+
+
+def plot(records: Sequence[FlightRecord], jobs: Sequence[Job], folder: Path) -> list[Path]:
+    """paths_<family>.png (top views of the first scenarios of each family or named
+    scenario, with the true paths coloured by outcome) and success.png (per family)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    from matplotlib.patches import Polygon
+
+    from ocu.sim.report import footprint_corners
+
+    folder.mkdir(parents=True, exist_ok=True)
+    scenarios = {j.scenario.name: j.scenario for j in jobs}
+    out = []
+    for name, rs in _groups(records):
+        names = list(dict.fromkeys(r.scenario for r in rs))[:_MAX_PANELS]
+        cols = min(len(names), 4)
+        nrows = math.ceil(len(names) / cols)
+        fig, axes = plt.subplots(nrows, cols, figsize=(4 * cols, 2.8 * nrows), squeeze=False)
+        for ax in axes.flat[len(names) :]:
+            ax.axis("off")
+        for ax, sc_name in zip(axes.flat, names, strict=False):
+            sc = scenarios[sc_name]
+            r0 = sc.room
+            ax.add_patch(
+                Polygon(
+                    [
+                        (r0.x_min, r0.y_min),
+                        (r0.x_max, r0.y_min),
+                        (r0.x_max, r0.y_max),
+                        (r0.x_min, r0.y_max),
+                    ],
+                    fill=False,
+                    color="grey",
+                )
+            )
+            for fp in sc.distractor_footprints():
+                ax.add_patch(Polygon(footprint_corners(fp), color="lightgrey"))
+            for fp in sc.footprints():
+                ax.add_patch(Polygon(footprint_corners(fp), color="tab:brown", alpha=0.6))
+            for r in (r for r in rs if r.scenario == sc_name):
+                if r.truth_path:
+                    ax.plot(
+                        *zip(*r.truth_path, strict=True),
+                        lw=1.0,
+                        color=_COLOURS.get(r.outcome, "tab:orange"),
+                    )
+            ax.plot([sc.start[0]], [sc.start[1]], "ko", ms=4)
+            ax.plot(*zip(*sc.waypoints, strict=True), "g*", ms=9)
+            ax.set_aspect("equal")
+            ax.set_title(sc_name, fontsize=8)
+            ax.tick_params(labelsize=6)
+        fig.suptitle(
+            f"{name}: true paths (green success, red collision, purple crash, orange timeout)",
+            fontsize=9,
+        )
+        fig.tight_layout()
+        path = folder / f"paths_{name.replace('/', '_')}.png"
+        fig.savefig(path, dpi=100)
+        plt.close(fig)
+        out.append(path)
+    groups = _groups(records)
+    fig, ax = plt.subplots(figsize=(1.2 * len(groups) + 2, 3.5))
+    rates = [100 * sum(r.outcome == "success" for r in rs) / len(rs) for _, rs in groups]
+    ax.bar([n for n, _ in groups], rates, color="tab:green")
+    ax.set_ylim(0, 100)
+    ax.set_ylabel("success (%)")
+    ax.set_title(f"success per family ({len(records)} flights)")
+    ax.tick_params(axis="x", labelsize=8)
+    fig.tight_layout()
+    path = folder / "success.png"
+    fig.savefig(path, dpi=100)
+    plt.close(fig)
+    out.append(path)
+    return out
