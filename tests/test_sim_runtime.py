@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import asyncio
+import contextlib
 import math
 from dataclasses import dataclass, field
 from typing import Any
@@ -163,8 +164,9 @@ async def test_a_collision_is_recorded_and_ends_the_run():
         )
     )
     outcome = await asyncio.wait_for(rt.run(until=lambda r: r.drone.crashed), 20.0)
+    # The OCU may already have ended the mission on the drone's CRASHED.
     flight.cancel()
-    with pytest.raises(asyncio.CancelledError):
+    with contextlib.suppress(asyncio.CancelledError):
         await flight
     assert outcome.collided and outcome.crashed and outcome.crash_reason == "collision"
     assert outcome.collision is not None and outcome.collision.obstacle_id == 7
