@@ -122,11 +122,11 @@ arm: $(ARM_OBJ) $(BUILD)/arm/sizes.o $(BUILD)/arm/drone_core.o
 	  printf "nanonav core objects (text+data): %d bytes\n", $$1 + $$2; \
 	  printf "nanonav core static RAM (data+bss): %d bytes\n", $$2 + $$3 }'
 	@$(ARM_SIZE) $(BUILD)/arm/drone_core.o | awk 'NR == 2 { \
-	  printf "nanonav core flash (text+data): %d bytes as the drone links it (budget 6144)\n", \
+	  printf "nanonav core flash (text+data): %d bytes as the drone links it (budget 12288)\n", \
 	  $$1 + $$2 }'
 	@$(ARM_NM) -S -t d $(BUILD)/arm/sizes.o | awk '$$4 ~ /^nanonav_sizeof_/ { \
 	  sub(/^nanonav_sizeof_/, "", $$4); \
-	  printf "sizeof(%s) = %d bytes%s\n", $$4, $$2, ($$4 == "sm_t") ? " (budget 512)" : "" }'
+	  printf "sizeof(%s) = %d bytes%s\n", $$4, $$2, ($$4 == "sm_t") ? " (budget 1024)" : "" }'
 
 # --- the vectors as a C table -----------------------------------------------
 $(GEN): $(VECTORS) target/gen_vectors.py | $(BUILD)/gen

@@ -67,6 +67,10 @@
 #endif
 
 /* Tuning limits of the PARAM group, tighter than planner_config_check's. */
+/* The planner mode the app boots in (PARAM nanonav.mode changes it). */
+#ifndef NANONAV_PLANNER_MODE
+#define NANONAV_PLANNER_MODE PLANNER_MODE_GUARD
+#endif
 #define NANONAV_K_VEL_MAX 10.0f /* the paper sweeps 0.5 .. 2 */
 #define NANONAV_V_MAX_MAX 2.0f  /* m/s, far above the paper's 1 m/s */
 
@@ -77,7 +81,7 @@
 /* ...over this many ticks (0.3 s). */
 #define ESTIMATOR_WINDOW_TICKS 30
 
-static sm_t sm; /* ~470 bytes: static, not on the 1.4 KB task stack */
+static sm_t sm; /* ~900 bytes: static, not on the 1.4 KB task stack */
 
 /* PARAM nanonav: written by the param task, applied by this task. */
 static float pKVel;
@@ -85,6 +89,8 @@ static float pAlpha;
 static float pBeta;
 static float pVMax;
 static float pMarginPx;
+static uint8_t pMode;
+static float pClearance;
 static float pHeight;
 static uint32_t pPerceptionTimeoutMs;
 static uint32_t pLinkTimeoutMs;
@@ -127,6 +133,8 @@ static void paramsFromConfig(void) {
   pBeta = sm.planner.cfg.beta;
   pVMax = sm.planner.cfg.v_max;
   pMarginPx = sm.planner.cfg.margin_px;
+  pMode = (uint8_t)sm.planner.cfg.mode;
+  pClearance = sm.planner.cfg.clearance_m;
   pHeight = sm.cfg.takeoff_height;
   pPerceptionTimeoutMs = sm.cfg.perception_timeout_ms;
   pLinkTimeoutMs = sm.cfg.link_timeout_ms;
@@ -138,6 +146,14 @@ static void revertFloat(const char *name, float *param, float active) {
   paramVarId_t id = paramGetVarId("nanonav", name);
   if (*param != active && PARAM_VARID_IS_VALID(id)) {
     paramSetFloat(id, active);
+  }
+  *param = active;
+}
+
+static void revertUint8(const char *name, uint8_t *param, uint8_t active) {
+  paramVarId_t id = paramGetVarId("nanonav", name);
+  if (*param != active && PARAM_VARID_IS_VALID(id)) {
+    paramSetInt(id, (int)active);
   }
   *param = active;
 }
@@ -162,6 +178,8 @@ static void applyParams(void) {
   pcfg.beta = pBeta;
   pcfg.v_max = pVMax;
   pcfg.margin_px = pMarginPx;
+  pcfg.mode = pMode;
+  pcfg.clearance_m = pClearance;
   sm_config_t scfg = sm.cfg;
   scfg.takeoff_height = pHeight;
   scfg.perception_timeout_ms = pPerceptionTimeoutMs;
@@ -180,6 +198,8 @@ static void applyParams(void) {
   revertFloat("beta", &pBeta, sm.planner.cfg.beta);
   revertFloat("v_max", &pVMax, sm.planner.cfg.v_max);
   revertFloat("margin_px", &pMarginPx, sm.planner.cfg.margin_px);
+  revertUint8("mode", &pMode, (uint8_t)sm.planner.cfg.mode);
+  revertFloat("clearance", &pClearance, sm.planner.cfg.clearance_m);
   revertFloat("height", &pHeight, sm.cfg.takeoff_height);
   revertUint("perc_to_ms", &pPerceptionTimeoutMs, sm.cfg.perception_timeout_ms);
   revertUint("link_to_ms", &pLinkTimeoutMs, sm.cfg.link_timeout_ms);
@@ -382,7 +402,10 @@ static void lookUpFirmwareVariables(void) {
 }
 
 void appMain(void) {
-  sm_init(&sm, NULL, NULL);
+  planner_config_t pcfg;
+  planner_config_default(&pcfg); /* the paper's parameters... */
+  pcfg.mode = NANONAV_PLANNER_MODE; /* ...in the mode the app flies by default */
+  sm_init(&sm, NULL, &pcfg);
   paramsFromConfig();
   lookUpFirmwareVariables();
   estimatorWatchRestart();
@@ -458,6 +481,11 @@ PARAM_ADD_WITH_CALLBACK(PARAM_FLOAT, beta, &pBeta, onParamChanged)
 PARAM_ADD_WITH_CALLBACK(PARAM_FLOAT, v_max, &pVMax, onParamChanged)
 /* Horizontal inflation of the box on each side, px (the paper's 20). */
 PARAM_ADD_WITH_CALLBACK(PARAM_FLOAT, margin_px, &pMarginPx, onParamChanged)
+/* Planner mode: 0 the paper's Algorithm 2, 1 the guard (planner.h). A change
+ * applies on the next tick; the guard's memory starts empty at START. */
+PARAM_ADD_WITH_CALLBACK(PARAM_UINT8, mode, &pMode, onParamChanged)
+/* Guard mode: the drone's radius plus a margin kept from obstacles, m. */
+PARAM_ADD_WITH_CALLBACK(PARAM_FLOAT, clearance, &pClearance, onParamChanged)
 /* Flight height of the next takeoff without an explicit height, m. */
 PARAM_ADD_WITH_CALLBACK(PARAM_FLOAT, height, &pHeight, onParamChanged)
 /* Ready without a DETECTION this long: hold position, ms. */

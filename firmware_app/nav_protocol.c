@@ -257,6 +257,7 @@ int nav_encode_detection(const nav_detection_t *m, uint8_t *buf, size_t cap) {
   put_u16(&buf[19], yM);
   put_u16(&buf[21], m->img_w);
   put_u16(&buf[23], m->img_h);
+  put_u16(&buf[25], m->age_ms);
   return NAV_LEN_DETECTION;
 }
 
@@ -301,6 +302,7 @@ int nav_decode_detection(const uint8_t *buf, size_t len, nav_detection_t *m) {
   out.yM = (float)yM / NAV_BOX_SCALE;
   out.img_w = img_w;
   out.img_h = img_h;
+  out.age_ms = get_u16(&buf[25]);
   *m = out;
   return NAV_OK;
 }

@@ -19,7 +19,8 @@
 #include <stddef.h>
 #include <stdint.h>
 
-#define NAV_PROTOCOL_VERSION 1
+/* 2: DETECTION carries the frame's age (age_ms). */
+#define NAV_PROTOCOL_VERSION 2
 
 /* The firmware crops app-channel packets longer than this. */
 #define NAV_MTU 30
@@ -34,7 +35,7 @@
 
 /* Encoded lengths, bytes. */
 #define NAV_LEN_COMMAND 9
-#define NAV_LEN_DETECTION 25
+#define NAV_LEN_DETECTION 27
 #define NAV_LEN_WAYPOINTS_HEADER 6
 #define NAV_LEN_STATE 19
 #define NAV_LEN_POSE 22
@@ -61,6 +62,8 @@
 #define NAV_BOX_SCALE 8.0f
 /* Scores travel as unsigned 16-bit fixed point, 1/65535. */
 #define NAV_SCORE_SCALE 65535.0f
+/* DETECTION.age_ms when the OCU does not know the frame's age. */
+#define NAV_AGE_UNKNOWN 65535
 
 /* Status codes (0 or a positive length = success). */
 #define NAV_OK 0
@@ -84,6 +87,8 @@ typedef struct {
   float score;            /* [0, 1] */
   float xm, ym, xM, yM;   /* box corners, px, inside [0, img_w] x [0, img_h] */
   uint16_t img_w, img_h;  /* image size, px (> 0 with a box) */
+  uint16_t age_ms; /* capture to this message's sending, ms, as the OCU
+                      estimates it; NAV_AGE_UNKNOWN if it cannot */
 } nav_detection_t;
 
 typedef struct {

@@ -32,6 +32,42 @@ void planner_config_default(planner_config_t *cfg) {
   cfg->risk_min = 0.2f;
   cfg->risk_max = 0.8f;
   cfg->target_radius = 0.10f;
+  /* Guard mode: the AI-deck's camera (324 px across 87 deg) and the paper's
+   * obstacles (0.5 m boxes: cube, short = two stacked, large = two side by
+   * side, column = three stacked). */
+  cfg->mode = PLANNER_MODE_PAPER;
+  cfg->focal_px = 170.7f;
+  static const float width[] = {0.5f, 0.5f, 1.0f, 0.5f};
+  static const float height[] = {0.5f, 1.0f, 0.5f, 1.5f};
+  for (int i = 0; i < PLANNER_CLASSES; i++) {
+    cfg->class_width[i] = width[i];
+    cfg->class_depth[i] = 0.5f;
+    cfg->class_height[i] = height[i];
+  }
+  cfg->clearance_m = 0.25f; /* 0.065 m of drone and propellers, 0.185 m margin */
+  cfg->gate_m = 0.3f;
+  cfg->k_stop = 1.0f;
+  cfg->memory_ms = 4000;
+  cfg->release_ms = 500;
+  cfg->forget_frames = 3;
+}
+
+static bool in_range(float v, float lo, float hi) { return v >= lo && v <= hi; }
+
+static int guard_config_check(const planner_config_t *cfg) {
+  bool ok = (cfg->mode == PLANNER_MODE_PAPER || cfg->mode == PLANNER_MODE_GUARD) &&
+            in_range(cfg->focal_px, 10.0f, 5000.0f) &&
+            in_range(cfg->clearance_m, 0.0f, 2.0f) &&
+            in_range(cfg->gate_m, 0.0f, 10.0f) &&
+            in_range(cfg->k_stop, 0.01f, 100.0f) && cfg->memory_ms >= 1 &&
+            cfg->memory_ms <= 600000 && cfg->release_ms <= 60000 &&
+            cfg->forget_frames >= 1 && cfg->forget_frames <= 100;
+  for (int i = 0; i < PLANNER_CLASSES; i++) {
+    ok = ok && in_range(cfg->class_width[i], 0.01f, 10.0f) &&
+         in_range(cfg->class_depth[i], 0.01f, 10.0f) &&
+         in_range(cfg->class_height[i], 0.01f, 10.0f);
+  }
+  return ok ? PLANNER_OK : PLANNER_ERR_INVALID;
 }
 
 int planner_config_check(const planner_config_t *cfg) {
@@ -53,7 +89,10 @@ int planner_config_check(const planner_config_t *cfg) {
       return PLANNER_ERR_INVALID;
     }
   }
-  return cfg->risk_max > cfg->risk_min ? PLANNER_OK : PLANNER_ERR_INVALID;
+  if (!(cfg->risk_max > cfg->risk_min)) {
+    return PLANNER_ERR_INVALID;
+  }
+  return guard_config_check(cfg);
 }
 
 void planner_init(planner_t *p, const planner_config_t *cfg) {
@@ -68,6 +107,7 @@ void planner_init(planner_t *p, const planner_config_t *cfg) {
   p->waypoint_count = 0;
   p->waypoint_index = 0;
   p->done = 0;
+  p->guard = (planner_guard_t){0};
   planner_reset_filters(p);
 }
 
@@ -98,6 +138,15 @@ void planner_reset_filters(planner_t *p) {
   p->v_rep = 0.0f;
   p->risk = 0.0f;
   p->last_psi_r = 0.0f;
+  planner_guard_t *g = &p->guard;
+  for (int i = 0; i < PLANNER_MEMORY_SLOTS; i++) {
+    g->discs[i].active = 0;
+  }
+  g->history_head = 0;
+  g->history_count = 0;
+  g->side = 0;
+  g->have_free = 0;
+  g->free_since_ms = 0;
 }
 
 /* Both filters take one new raw sample per processed frame. */
@@ -156,47 +205,45 @@ int planner_observe_box(planner_t *p, float xm, float ym, float xM, float yM,
   return PLANNER_OK;
 }
 
-int planner_step(planner_t *p, float x, float y, float yaw_deg,
-                 planner_output_t *out) {
-  const float pose[] = {x, y, yaw_deg};
-  const bool pose_ok = finite_all(pose, 3);
-  /* Zeros unless the planner drives: an invalid pose, no plan, the mission
-   * done, or a waypoint reached on this tick (stayOnTarget). */
-  float v_d = 0.0f, yaw_rate = 0.0f, psi_r = 0.0f, psi_rep = 0.0f;
-  int event = PLANNER_EVENT_NONE;
-
-  if (pose_ok && !p->done && p->waypoint_count > 0) {
-    const float xg = p->waypoints[2 * p->waypoint_index] - x;
-    const float yg = p->waypoints[2 * p->waypoint_index + 1] - y;
-    const float dist = sqrtf(xg * xg + yg * yg);
-    if (dist < p->cfg.target_radius) {
-      /* updateTarget: stop for this tick, head for the next waypoint. */
-      if (p->waypoint_index + 1 < p->waypoint_count) {
-        p->waypoint_index++;
-        event = PLANNER_EVENT_WAYPOINT_REACHED;
-      } else {
-        p->done = 1;
-        event = PLANNER_EVENT_FINAL_REACHED;
-      }
-    } else {
-      const float yaw = yaw_deg / RAD_TO_DEG;
-      const float cy = cosf(yaw);
-      const float sy = sinf(yaw);
-      const float dx = cy * xg + sy * yg;
-      const float dy = -sy * xg + cy * yg;
-      psi_r = atan2f(dy, dx) * RAD_TO_DEG;
-      if (psi_r <= -180.0f) {
-        psi_r = 180.0f; /* the contract's range is (-180, 180] */
-      }
-      const float heading = 1.0f - fabsf(psi_r) / 180.0f;
-      v_d = fminf(p->cfg.v_max, dist * p->safety * heading);
-      psi_rep = atan2f(p->v_rep, v_d) * RAD_TO_DEG;
-      yaw_rate = clampf((psi_r * p->safety + psi_rep) / p->cfg.dt,
-                        -p->cfg.yaw_rate_max, p->cfg.yaw_rate_max);
-    }
-    p->last_psi_r = psi_r;
+/* updateTarget, shared by both modes: true (and the event) when the current
+ * waypoint is within target_radius, which moves on to the next one. */
+static bool update_target(planner_t *p, float x, float y, float *dist,
+                          int *event) {
+  const float xg = p->waypoints[2 * p->waypoint_index] - x;
+  const float yg = p->waypoints[2 * p->waypoint_index + 1] - y;
+  *dist = sqrtf(xg * xg + yg * yg);
+  if (*dist >= p->cfg.target_radius) {
+    return false;
   }
+  if (p->waypoint_index + 1 < p->waypoint_count) {
+    p->waypoint_index++;
+    *event = PLANNER_EVENT_WAYPOINT_REACHED;
+  } else {
+    p->done = 1;
+    *event = PLANNER_EVENT_FINAL_REACHED;
+  }
+  return true;
+}
 
+/* The target's bearing in the body frame, deg in (-180, 180]. */
+static float target_bearing(const planner_t *p, float x, float y, float yaw_deg) {
+  const float xg = p->waypoints[2 * p->waypoint_index] - x;
+  const float yg = p->waypoints[2 * p->waypoint_index + 1] - y;
+  const float yaw = yaw_deg / RAD_TO_DEG;
+  const float cy = cosf(yaw);
+  const float sy = sinf(yaw);
+  const float dx = cy * xg + sy * yg;
+  const float dy = -sy * xg + cy * yg;
+  float psi_r = atan2f(dy, dx) * RAD_TO_DEG;
+  if (psi_r <= -180.0f) {
+    psi_r = 180.0f; /* the contract's range is (-180, 180] */
+  }
+  return psi_r;
+}
+
+static void fill_output(const planner_t *p, float v_d, float yaw_rate,
+                        float psi_r, float psi_rep, int event,
+                        planner_output_t *out) {
   out->v_forward = v_d;
   out->yaw_rate = yaw_rate;
   out->safety = p->safety;
@@ -207,5 +254,422 @@ int planner_step(planner_t *p, float x, float y, float yaw_deg,
   out->waypoint_index = p->waypoint_index;
   out->event = event;
   out->done = p->done;
+}
+
+int planner_step(planner_t *p, float x, float y, float yaw_deg,
+                 planner_output_t *out) {
+  const float pose[] = {x, y, yaw_deg};
+  const bool pose_ok = finite_all(pose, 3);
+  /* Zeros unless the planner drives: an invalid pose, no plan, the mission
+   * done, or a waypoint reached on this tick (stayOnTarget). */
+  float v_d = 0.0f, yaw_rate = 0.0f, psi_r = 0.0f, psi_rep = 0.0f;
+  int event = PLANNER_EVENT_NONE;
+
+  if (pose_ok && !p->done && p->waypoint_count > 0) {
+    float dist;
+    if (!update_target(p, x, y, &dist, &event)) {
+      psi_r = target_bearing(p, x, y, yaw_deg);
+      const float heading = 1.0f - fabsf(psi_r) / 180.0f;
+      v_d = fminf(p->cfg.v_max, dist * p->safety * heading);
+      psi_rep = atan2f(p->v_rep, v_d) * RAD_TO_DEG;
+      yaw_rate = clampf((psi_r * p->safety + psi_rep) / p->cfg.dt,
+                        -p->cfg.yaw_rate_max, p->cfg.yaw_rate_max);
+    }
+    p->last_psi_r = psi_r;
+  }
+
+  fill_output(p, v_d, yaw_rate, psi_r, psi_rep, event, out);
   return pose_ok ? PLANNER_OK : PLANNER_ERR_INVALID;
+}
+
+/* ---- guard mode -------------------------------------------------------- */
+
+/* Wraps an angle in degrees into (-180, 180]. */
+static float wrap_deg(float a) {
+  while (a > 180.0f) {
+    a -= 360.0f;
+  }
+  while (a <= -180.0f) {
+    a += 360.0f;
+  }
+  return a;
+}
+
+/* Surface distances (m) that map to risk 0 and risk 1 (telemetry only). */
+#define GUARD_RISK_FAR_M 2.5f
+#define GUARD_RISK_NEAR_M 0.5f
+/* A box edge this close to the image border (px) counts as cut by it. */
+#define GUARD_EDGE_PX 0.5f
+/* In-view test for forgetting: inside the view by this much, and a disc
+ * surface between these distances (nearer, its base may be out of view). */
+#define GUARD_VIEW_INSET_DEG 10.0f
+#define GUARD_VIEW_NEAR_M 0.4f
+#define GUARD_VIEW_FAR_M 3.0f
+/* The shrunk disc of a target inside it stops this short of the target, and
+ * a disc that would shrink below GUARD_MIN_RADIUS_M is not avoided at all. */
+#define GUARD_TARGET_GAP_M 0.05f
+#define GUARD_MIN_RADIUS_M 0.1f
+/* The kept side yields when it needs this much more sweep than the other. */
+#define GUARD_SWITCH_DEG 90.0f
+/* A heading swept past an interval's edge goes this far beyond it. */
+#define GUARD_SWEEP_EPS_DEG 0.5f
+
+static uint32_t ms_since(uint32_t now_ms, uint32_t then_ms) {
+  /* Wrap-safe; a time stamp from the future counts as now. */
+  int32_t d = (int32_t)(now_ms - then_ms);
+  return d > 0 ? (uint32_t)d : 0u;
+}
+
+void planner_record_pose(planner_t *p, uint32_t now_ms, float x, float y,
+                         float yaw_deg) {
+  const float pose[] = {x, y, yaw_deg};
+  if (!finite_all(pose, 3)) {
+    return;
+  }
+  planner_guard_t *g = &p->guard;
+  if (g->history_count > 0) {
+    const planner_pose_t *last =
+        &g->history[(g->history_head + PLANNER_HISTORY - 1) % PLANNER_HISTORY];
+    if (ms_since(now_ms, last->t_ms) < PLANNER_HISTORY_PERIOD_MS) {
+      return;
+    }
+  }
+  g->history[g->history_head] = (planner_pose_t){now_ms, x, y, yaw_deg};
+  g->history_head = (uint8_t)((g->history_head + 1) % PLANNER_HISTORY);
+  if (g->history_count < PLANNER_HISTORY) {
+    g->history_count++;
+  }
+}
+
+/* The pose at t_ms, interpolated between the two recorded poses around it;
+ * the oldest or the newest outside the history. False with no history. */
+static bool pose_at(const planner_guard_t *g, uint32_t t_ms, planner_pose_t *out) {
+  if (g->history_count == 0) {
+    return false;
+  }
+  /* Walk from the newest back; i = 0 is the newest. */
+  const planner_pose_t *newer = 0;
+  for (int i = 0; i < g->history_count; i++) {
+    const planner_pose_t *h =
+        &g->history[(g->history_head + 2 * PLANNER_HISTORY - 1 - i) % PLANNER_HISTORY];
+    if ((int32_t)(t_ms - h->t_ms) >= 0) {
+      if (newer == 0) {
+        *out = *h; /* newer than every record */
+        return true;
+      }
+      const float span = (float)(newer->t_ms - h->t_ms);
+      const float f = span > 0.0f ? (float)(t_ms - h->t_ms) / span : 0.0f;
+      out->t_ms = t_ms;
+      out->x = h->x + f * (newer->x - h->x);
+      out->y = h->y + f * (newer->y - h->y);
+      out->yaw_deg = wrap_deg(h->yaw_deg + f * wrap_deg(newer->yaw_deg - h->yaw_deg));
+      return true;
+    }
+    newer = h;
+  }
+  *out = *newer; /* older than every record: the oldest */
+  return true;
+}
+
+static float disc_radius(const planner_config_t *cfg, int cls) {
+  const float w = cfg->class_width[cls];
+  const float d = cfg->class_depth[cls];
+  return 0.5f * sqrtf(w * w + d * d);
+}
+
+/* Empty frame: a disc well inside the view that is not seen again is a
+ * false alarm (or gone) after forget_frames such frames. */
+static void guard_observe_none(planner_t *p, float img_w, const planner_pose_t *cam) {
+  planner_guard_t *g = &p->guard;
+  const float half_view =
+      atanf(0.5f * img_w / p->cfg.focal_px) * RAD_TO_DEG - GUARD_VIEW_INSET_DEG;
+  for (int i = 0; i < PLANNER_MEMORY_SLOTS; i++) {
+    planner_disc_t *d = &g->discs[i];
+    if (!d->active) {
+      continue;
+    }
+    const float dx = d->x - cam->x;
+    const float dy = d->y - cam->y;
+    const float surface = sqrtf(dx * dx + dy * dy) - d->radius;
+    const float bearing = wrap_deg(atan2f(dy, dx) * RAD_TO_DEG - cam->yaw_deg);
+    if (fabsf(bearing) < half_view && surface > GUARD_VIEW_NEAR_M &&
+        surface < GUARD_VIEW_FAR_M) {
+      if (++d->misses >= p->cfg.forget_frames) {
+        d->active = 0;
+      }
+    }
+  }
+}
+
+static void guard_observe_box(planner_t *p, int cls, float xm, float ym, float xM,
+                              float yM, float img_w, float img_h,
+                              uint32_t capture_ms, const planner_pose_t *cam) {
+  const planner_config_t *cfg = &p->cfg;
+  const float f = cfg->focal_px;
+  const float c = 0.5f * img_w;
+  const float width = cfg->class_width[cls];
+  /* Boxes are at least a pixel: a degenerate one must not give range 0. */
+  const float bw = fmaxf(xM - xm, 1.0f);
+  const float bh = fmaxf(yM - ym, 1.0f);
+  const bool cut_left = xm <= GUARD_EDGE_PX;
+  const bool cut_right = xM >= img_w - GUARD_EDGE_PX;
+  const bool cut_vertical = ym <= GUARD_EDGE_PX || yM >= img_h - GUARD_EDGE_PX;
+  const float range_w = f * width / bw;
+  const float range_h = f * cfg->class_height[cls] / bh;
+  float range;
+  if (!cut_left && !cut_right) {
+    range = range_w;
+  } else if (!cut_vertical) {
+    range = range_h;
+  } else {
+    range = fminf(range_w, range_h); /* both cut: both overestimate */
+  }
+  range = clampf(range, 0.05f, 20.0f);
+
+  float bearing; /* deg, + left, of the obstacle's centre */
+  const float half_angle = atanf(0.5f * width / range) * RAD_TO_DEG;
+  if (cut_left && !cut_right) {
+    bearing = atanf((c - xM) / f) * RAD_TO_DEG + half_angle;
+  } else if (cut_right && !cut_left) {
+    bearing = atanf((c - xm) / f) * RAD_TO_DEG - half_angle;
+  } else {
+    bearing = atanf((c - 0.5f * (xm + xM)) / f) * RAD_TO_DEG;
+  }
+  const float centre = range + 0.5f * cfg->class_depth[cls];
+  const float heading = (cam->yaw_deg + bearing) / RAD_TO_DEG;
+  const float ox = cam->x + centre * cosf(heading);
+  const float oy = cam->y + centre * sinf(heading);
+
+  planner_guard_t *g = &p->guard;
+  const float gate = 0.3f + 0.15f * range;
+  int match = -1, free_slot = -1, oldest = 0;
+  float best = gate;
+  uint32_t oldest_age = 0;
+  for (int i = 0; i < PLANNER_MEMORY_SLOTS; i++) {
+    planner_disc_t *d = &g->discs[i];
+    if (!d->active) {
+      if (free_slot < 0) {
+        free_slot = i;
+      }
+      continue;
+    }
+    const float dist = sqrtf((d->x - ox) * (d->x - ox) + (d->y - oy) * (d->y - oy));
+    if (dist < best) {
+      best = dist;
+      match = i;
+    }
+    const uint32_t age = ms_since(capture_ms, d->seen_ms);
+    if (age >= oldest_age) {
+      oldest_age = age;
+      oldest = i;
+    }
+  }
+  planner_disc_t *d;
+  if (match >= 0) {
+    d = &g->discs[match];
+    d->x += 0.5f * (ox - d->x);
+    d->y += 0.5f * (oy - d->y);
+  } else {
+    d = &g->discs[free_slot >= 0 ? free_slot : oldest];
+    d->x = ox;
+    d->y = oy;
+  }
+  d->radius = disc_radius(cfg, cls);
+  d->seen_ms = capture_ms;
+  d->active = 1;
+  d->misses = 0;
+  d->cls = (uint8_t)cls;
+}
+
+int planner_observe(planner_t *p, int cls, float xm, float ym, float xM,
+                    float yM, float img_w, float img_h, uint32_t capture_ms) {
+  if (cls == PLANNER_CLASS_NONE) {
+    if (p->cfg.mode == PLANNER_MODE_PAPER) {
+      planner_observe_none(p);
+      return PLANNER_OK;
+    }
+    /* Without an image size the view is unknown: nothing is forgotten. */
+    planner_pose_t cam;
+    if (isfinite(img_w) && img_w > 0.0f && pose_at(&p->guard, capture_ms, &cam)) {
+      guard_observe_none(p, img_w, &cam);
+    }
+    return PLANNER_OK;
+  }
+  const float v[] = {xm, ym, xM, yM, img_w, img_h};
+  if (cls < 0 || cls >= PLANNER_CLASSES || !finite_all(v, 6) || xM < xm ||
+      yM < ym || img_w <= 0.0f || img_h <= 0.0f) {
+    return PLANNER_ERR_INVALID;
+  }
+  if (p->cfg.mode == PLANNER_MODE_PAPER) {
+    return planner_observe_box(p, xm, ym, xM, yM, img_w);
+  }
+  planner_pose_t cam;
+  if (!pose_at(&p->guard, capture_ms, &cam)) {
+    return PLANNER_OK; /* no pose yet: nowhere to put it */
+  }
+  guard_observe_box(p, cls, xm, ym, xM, yM, img_w, img_h, capture_ms, &cam);
+  return PLANNER_OK;
+}
+
+/* A disc as the steering sees it from (x, y). */
+typedef struct {
+  float bearing;  /* deg, world */
+  float half;     /* deg, half-width of the blocked interval */
+  float dist;     /* m, to the centre */
+  float radius;   /* m, the disc's own */
+  float cx, cy;   /* m, centre */
+} guard_view_t;
+
+/* Sweeps the world heading h past every blocked interval towards side
+ * (+1 ccw, -1 cw); returns the swept angle (deg, >= 0), 360 if blocked all
+ * round. */
+static float sweep(const guard_view_t *v, int n, float goal, int side, float *h) {
+  float swept = 0.0f;
+  *h = goal;
+  for (int pass = 0; pass <= n; pass++) {
+    bool moved = false;
+    for (int i = 0; i < n; i++) {
+      const float off = wrap_deg(*h - v[i].bearing);
+      if (fabsf(off) < v[i].half) {
+        /* Out through the edge on this side. */
+        const float step = v[i].half + GUARD_SWEEP_EPS_DEG - (float)side * off;
+        swept += step;
+        *h = wrap_deg(*h + (float)side * step);
+        moved = true;
+      }
+    }
+    if (!moved) {
+      return swept;
+    }
+  }
+  return 360.0f;
+}
+
+static int guard_tick(planner_t *p, uint32_t now_ms, float x, float y,
+                      float yaw_deg, planner_output_t *out) {
+  planner_guard_t *g = &p->guard;
+  const planner_config_t *cfg = &p->cfg;
+  float v_d = 0.0f, yaw_rate = 0.0f, psi_r = 0.0f, psi_rep = 0.0f;
+  int event = PLANNER_EVENT_NONE;
+
+  for (int i = 0; i < PLANNER_MEMORY_SLOTS; i++) {
+    if (g->discs[i].active && ms_since(now_ms, g->discs[i].seen_ms) > cfg->memory_ms) {
+      g->discs[i].active = 0;
+    }
+  }
+  float dist;
+  if (p->done || p->waypoint_count == 0 || update_target(p, x, y, &dist, &event)) {
+    fill_output(p, 0.0f, 0.0f, 0.0f, 0.0f, event, out);
+    return PLANNER_OK;
+  }
+  const float tx = p->waypoints[2 * p->waypoint_index];
+  const float ty = p->waypoints[2 * p->waypoint_index + 1];
+  const float goal = atan2f(ty - y, tx - x) * RAD_TO_DEG;
+
+  guard_view_t v[PLANNER_MEMORY_SLOTS];
+  int n = 0;
+  float nearest = INFINITY; /* surface distance of the nearest disc in reach */
+  for (int i = 0; i < PLANNER_MEMORY_SLOTS; i++) {
+    const planner_disc_t *d = &g->discs[i];
+    if (!d->active) {
+      continue;
+    }
+    const float dx = d->x - x;
+    const float dy = d->y - y;
+    const float dd = sqrtf(dx * dx + dy * dy);
+    if (dd - d->radius > dist + cfg->gate_m) {
+      continue; /* beyond the target */
+    }
+    float inflated = d->radius + cfg->clearance_m;
+    const float to_target = sqrtf((tx - d->x) * (tx - d->x) + (ty - d->y) * (ty - d->y));
+    if (to_target < inflated + GUARD_TARGET_GAP_M) {
+      inflated = to_target - GUARD_TARGET_GAP_M;
+      if (inflated < GUARD_MIN_RADIUS_M) {
+        continue; /* the target is on it: nothing to steer round */
+      }
+    }
+    guard_view_t *w = &v[n++];
+    w->bearing = atan2f(dy, dx) * RAD_TO_DEG;
+    w->dist = dd;
+    w->radius = fminf(d->radius, inflated);
+    w->cx = d->x;
+    w->cy = d->y;
+    if (dd > inflated) {
+      w->half = asinf(inflated / dd) * RAD_TO_DEG;
+    } else {
+      /* Inside the inflated disc: the half-plane towards it, and more the
+       * deeper in, so the way out also leads away. */
+      const float depth = clampf((inflated - dd) / fmaxf(inflated - w->radius, 1e-3f),
+                                 0.0f, 1.0f);
+      w->half = 90.0f + 45.0f * depth;
+    }
+    nearest = fminf(nearest, dd - d->radius);
+  }
+
+  float heading = goal;
+  bool blocked = false;
+  for (int i = 0; i < n; i++) {
+    blocked = blocked || fabsf(wrap_deg(goal - v[i].bearing)) < v[i].half;
+  }
+  if (blocked) {
+    g->have_free = 0;
+    float h_left, h_right;
+    const float left = sweep(v, n, goal, 1, &h_left);
+    const float right = sweep(v, n, goal, -1, &h_right);
+    if (g->side == 0) {
+      g->side = right < left ? -1 : 1;
+    } else if (g->side > 0 && left > right + GUARD_SWITCH_DEG) {
+      g->side = -1;
+    } else if (g->side < 0 && right > left + GUARD_SWITCH_DEG) {
+      g->side = 1;
+    }
+    heading = g->side > 0 ? h_left : h_right;
+  } else if (g->side != 0) {
+    if (!g->have_free) {
+      g->have_free = 1;
+      g->free_since_ms = now_ms;
+    } else if (ms_since(now_ms, g->free_since_ms) >= cfg->release_ms) {
+      g->side = 0;
+      g->have_free = 0;
+    }
+  }
+
+  const float error = wrap_deg(heading - yaw_deg);
+  /* Free run along the current heading to a disc's own radius. */
+  const float yaw = yaw_deg / RAD_TO_DEG;
+  const float ux = cosf(yaw), uy = sinf(yaw);
+  float run = INFINITY;
+  for (int i = 0; i < n; i++) {
+    const float dx = v[i].cx - x, dy = v[i].cy - y;
+    const float b = dx * ux + dy * uy;
+    const float c2 = v[i].dist * v[i].dist - v[i].radius * v[i].radius;
+    if (b > 0.0f && b * b >= c2) {
+      run = fminf(run, c2 > 0.0f ? b - sqrtf(b * b - c2) : 0.0f);
+    }
+  }
+  v_d = fminf(cfg->v_max, dist) * fmaxf(0.0f, cosf(error / RAD_TO_DEG));
+  v_d = fminf(v_d, cfg->k_stop * run);
+  yaw_rate = clampf(error / cfg->dt, -cfg->yaw_rate_max, cfg->yaw_rate_max);
+  psi_r = target_bearing(p, x, y, yaw_deg);
+  psi_rep = wrap_deg(heading - goal);
+  p->last_psi_r = psi_r;
+  p->risk = clampf((GUARD_RISK_FAR_M - nearest) / (GUARD_RISK_FAR_M - GUARD_RISK_NEAR_M),
+                   0.0f, 1.0f);
+  p->safety = 1.0f - p->risk;
+  p->v_rep = (float)g->side;
+  fill_output(p, v_d, yaw_rate, psi_r, psi_rep, event, out);
+  return PLANNER_OK;
+}
+
+int planner_tick(planner_t *p, uint32_t now_ms, float x, float y,
+                 float yaw_deg, planner_output_t *out) {
+  if (p->cfg.mode == PLANNER_MODE_PAPER) {
+    return planner_step(p, x, y, yaw_deg, out);
+  }
+  const float pose[] = {x, y, yaw_deg};
+  if (!finite_all(pose, 3)) {
+    fill_output(p, 0.0f, 0.0f, 0.0f, 0.0f, PLANNER_EVENT_NONE, out);
+    return PLANNER_ERR_INVALID;
+  }
+  return guard_tick(p, now_ms, x, y, yaw_deg, out);
 }

@@ -1,10 +1,11 @@
 /*
- * nanonav reactive planner (paper Section III-D, Algorithm 2).
+ * nanonav reactive planner, in two modes (planner_config_t.mode).
  *
- * Turns the best bounding box of the latest camera frame into a forward speed
- * and a yaw rate that steer the drone towards its current waypoint while
- * turning away from the obstacle. The exact contract is the project's planner
- * specification; the points it decides where the paper is ambiguous are:
+ * PLANNER_MODE_PAPER (paper Section III-D, Algorithm 2) turns the best
+ * bounding box of the latest camera frame into a forward speed and a yaw rate
+ * that steer the drone towards its current waypoint while turning away from
+ * the obstacle. The exact contract is the project's planner specification;
+ * the points it decides where the paper is ambiguous are:
  *
  *  [decided] risk uses the inflated box width, xM - xm + 2 margin_px, not
  *            clipped to the image (contract revision 2: the paper's text
@@ -15,6 +16,46 @@
  *            low-pass filter decays the memory of a past danger.
  *  [decided] the heading factor of the forward speed is 1 - |psi_r|/180, not
  *            the paper's |psi_r/180 - 1|, which is asymmetric left/right.
+ *
+ * PLANNER_MODE_GUARD places each detected obstacle in the world and steers
+ * round the remembered ones by geometry. Its choices:
+ *
+ *  [guard] range from the box: focal_px x the class's known width / box width
+ *          in px; from the height instead when the box touches the image's
+ *          left or right edge, and the smaller of the two when it touches
+ *          both a side and the top or bottom. A box cut by one side edge is
+ *          centred from its visible edge and the class's angular half-width.
+ *  [guard] the obstacle is a disc: centre range + depth/2 along the box's
+ *          bearing, radius half the footprint's diagonal, placed from the
+ *          pose at the frame's capture time (capture_ms, the drone's clock:
+ *          the caller subtracts the frame's age), interpolated in a short
+ *          pose history (planner_record_pose) - latency compensation.
+ *  [guard] a memory of PLANNER_MEMORY_SLOTS discs: a detection within
+ *          0.3 m + 0.15 x range of a disc's centre refines it (half-way), else
+ *          takes a free slot or the one seen least recently. A disc is
+ *          forgotten memory_ms after it was last seen, or after
+ *          forget_frames frames with no obstacle at all while it stood well
+ *          inside the view (a false alarm); a frame reports only its best box,
+ *          so a box elsewhere says nothing of the other discs.
+ *  [guard] steering: each disc within reach (its surface no farther than the
+ *          target + gate_m) blocks the headings within asin((r + clearance_m)
+ *          / distance) of its bearing, a half-plane and more once the drone
+ *          is inside that inflated disc. The heading is the target's bearing
+ *          swept past every blocked interval on one side. A target inside an
+ *          inflated disc shrinks that disc to 5 cm short of the target, so
+ *          a waypoint just behind an obstacle is still reached.
+ *  [guard] side commitment: the side with the smaller sweep is chosen when
+ *          the target's bearing first becomes blocked, and kept (ties go
+ *          left) until the bearing has been free for release_ms, or until the
+ *          kept side needs 90 deg more sweep than the other.
+ *  [guard] speed: min(v_max, distance to target) x max(0, cos(heading error)),
+ *          and at most k_stop x the free run along the current heading to a
+ *          disc's own radius. A disc filling the view puts the heading beyond
+ *          90 deg: the drone turns in place towards the free side, no dead
+ *          end. Yaw rate: heading error / dt, capped, as in the paper mode.
+ *  [guard] outputs: risk 0 .. 1 as the nearest disc's surface comes from
+ *          2.5 m to 0.5 m, safety = 1 - risk, v_rep = the committed side
+ *          (+1 left, -1 right, 0 none), psi_rep = heading - target bearing.
  *
  * Plain C99, float only (the STM32F405 FPU is single precision), O(1) per
  * call, no allocation, all state in the caller-owned planner_t. Every function
@@ -39,6 +80,21 @@
 #define PLANNER_MAX_V 5
 #define PLANNER_MAX_YAW_RATE 720
 
+/* planner_config_t.mode */
+#define PLANNER_MODE_PAPER 0
+#define PLANNER_MODE_GUARD 1
+
+/* Obstacle classes (the protocol's numbering) and "no obstacle". */
+#define PLANNER_CLASSES 4
+#define PLANNER_CLASS_NONE 255
+
+/* Guard mode: remembered obstacles, and poses kept for latency compensation
+ * (one every PLANNER_HISTORY_PERIOD_MS: 16 x 40 ms covers 0.64 s, the RAW
+ * stream's capture-to-command delay with room to spare). */
+#define PLANNER_MEMORY_SLOTS 4
+#define PLANNER_HISTORY 16
+#define PLANNER_HISTORY_PERIOD_MS 40
+
 /* Status codes. */
 #define PLANNER_OK 0
 #define PLANNER_ERR_INVALID -1
@@ -59,7 +115,43 @@ typedef struct {
   float risk_min;      /* box width / image width mapped to risk 0 */
   float risk_max;      /* box width / image width mapped to risk 1 */
   float target_radius; /* a waypoint counts as reached inside this radius, m */
+  /* Guard mode only (the paper mode ignores them). */
+  int32_t mode;        /* PLANNER_MODE_* */
+  float focal_px;      /* the camera's focal length, px (AI-deck: 170.7) */
+  float class_width[PLANNER_CLASSES];  /* m, across the image */
+  float class_depth[PLANNER_CLASSES];  /* m, along the line of sight */
+  float class_height[PLANNER_CLASSES]; /* m */
+  float clearance_m;   /* the drone's radius + a margin, m */
+  float gate_m;        /* discs beyond the target + this are ignored, m */
+  float k_stop;        /* 1/s: speed cap per metre of free run */
+  uint32_t memory_ms;  /* a disc not seen for this long is forgotten */
+  uint32_t release_ms; /* the target's bearing free this long releases the side */
+  uint32_t forget_frames; /* empty frames with a disc in view that drop it */
 } planner_config_t;
+
+typedef struct {
+  float x, y;       /* m, world */
+  float radius;     /* m */
+  uint32_t seen_ms; /* the capture time of its last detection */
+  uint8_t active;
+  uint8_t misses;   /* empty frames while in view, since last seen */
+  uint8_t cls;
+} planner_disc_t;
+
+typedef struct {
+  uint32_t t_ms;
+  float x, y, yaw_deg;
+} planner_pose_t;
+
+typedef struct {
+  planner_disc_t discs[PLANNER_MEMORY_SLOTS];
+  planner_pose_t history[PLANNER_HISTORY]; /* a ring, newest at head - 1 */
+  uint8_t history_head;
+  uint8_t history_count;
+  int8_t side;          /* committed side: +1 left, -1 right, 0 none */
+  uint8_t have_free;    /* free_since_ms is valid */
+  uint32_t free_since_ms; /* since when the target's bearing is free */
+} planner_guard_t;
 
 typedef struct {
   float v_forward; /* m/s along body x, in [0, v_max] */
@@ -84,6 +176,7 @@ typedef struct {
   float v_rep;        /* filter state v_rep, starts at 0 */
   float risk;         /* risk of the last observation */
   float last_psi_r;   /* psi_r of the last step, breaks L == R ties */
+  planner_guard_t guard; /* guard mode's memory (unused in paper mode) */
 } planner_t;
 
 /* The paper's parameters (see the planner specification's table). */
@@ -105,9 +198,10 @@ int planner_set_config(planner_t *p, const planner_config_t *cfg);
  * their state. Returns PLANNER_OK or PLANNER_ERR_INVALID (nothing changed). */
 int planner_set_waypoints(planner_t *p, const float *xy, int count);
 
-/* Forgets past observations: S = 1, v_rep = 0, risk = 0 (as at init). The
- * state machine calls it when the planner takes over, so frames seen on the
- * ground or while hovering do not steer the first metres. */
+/* Forgets past observations: S = 1, v_rep = 0, risk = 0 (as at init), and
+ * in guard mode the remembered obstacles, the committed side and the pose
+ * history. The state machine calls it when the planner takes over, so frames
+ * seen on the ground or while hovering do not steer the first metres. */
 void planner_reset_filters(planner_t *p);
 
 /* A processed frame with no obstacle. */
@@ -124,5 +218,27 @@ int planner_observe_box(planner_t *p, float xm, float ym, float xM, float yM,
  * and returns PLANNER_ERR_INVALID. */
 int planner_step(planner_t *p, float x, float y, float yaw_deg,
                  planner_output_t *out);
+
+/* The calls the state machine makes, in either mode. */
+
+/* A processed frame: cls PLANNER_CLASS_NONE (the box is ignored) or
+ * 0 .. PLANNER_CLASSES - 1 with its box; img_w, img_h the image size, px;
+ * capture_ms the frame's capture time on the drone's clock. The paper mode
+ * calls planner_observe_none or planner_observe_box. Returns
+ * PLANNER_ERR_INVALID, changing nothing, for an unknown class, a non-finite
+ * value, an inverted box or an image size <= 0. */
+int planner_observe(planner_t *p, int cls, float xm, float ym, float xM,
+                    float yM, float img_w, float img_h, uint32_t capture_ms);
+
+/* Keeps the pose estimate at now_ms for latency compensation, at most one
+ * every PLANNER_HISTORY_PERIOD_MS; a non-finite pose is ignored. Call it
+ * every tick, flying or not (cheap in both modes). */
+void planner_record_pose(planner_t *p, uint32_t now_ms, float x, float y,
+                         float yaw_deg);
+
+/* One control tick at now_ms: planner_step in paper mode, the guard's step
+ * (same outputs, same waypoint logic) in guard mode. */
+int planner_tick(planner_t *p, uint32_t now_ms, float x, float y,
+                 float yaw_deg, planner_output_t *out);
 
 #endif /* NANONAV_PLANNER_H */

@@ -237,14 +237,13 @@ static bool handle_detection(sm_t *sm, uint32_t now_ms,
     /* A resent or reordered older frame: the planner has seen newer. */
     return false;
   }
-  int rc;
-  if (det->obstacle_class == NAV_CLASS_NONE) {
-    planner_observe_none(&sm->planner);
-    rc = PLANNER_OK;
-  } else {
-    rc = planner_observe_box(&sm->planner, det->xm, det->ym, det->xM, det->yM,
-                             (float)det->img_w);
-  }
+  /* The frame's capture time on the drone's clock: the OCU's estimate of its
+   * age, less nothing for the radio (a few ms). */
+  const uint32_t capture_ms =
+      det->age_ms == NAV_AGE_UNKNOWN ? now_ms : now_ms - det->age_ms;
+  int rc = planner_observe(&sm->planner, det->obstacle_class, det->xm, det->ym,
+                           det->xM, det->yM, (float)det->img_w,
+                           (float)det->img_h, capture_ms);
   if (rc != PLANNER_OK) {
     return false; /* cannot happen after the decoder's checks; never fly on it */
   }
@@ -377,6 +376,7 @@ void sm_step(sm_t *sm, uint32_t now_ms, const sm_pose_t *pose,
   const bool pose_ok = pose != 0 && pose_finite(pose);
   if (pose_ok) {
     sm->last_pose = *pose;
+    planner_record_pose(&sm->planner, now_ms, pose->x, pose->y, pose->yaw_deg);
   }
   if (!sm->clock_started) {
     sm->clock_started = true;
@@ -444,7 +444,7 @@ void sm_step(sm_t *sm, uint32_t now_ms, const sm_pose_t *pose,
   bool drive = sm->state == SM_STATE_READY && !sm->perception_hold &&
                !sm->planner.done && pose_ok;
   if (drive) {
-    planner_step(&sm->planner, pose->x, pose->y, pose->yaw_deg, &out->plan);
+    planner_tick(&sm->planner, now_ms, pose->x, pose->y, pose->yaw_deg, &out->plan);
     if (out->plan.event == PLANNER_EVENT_WAYPOINT_REACHED) {
       emit(sm, SM_EVENT_WAYPOINT_REACHED);
     } else if (out->plan.event == PLANNER_EVENT_FINAL_REACHED) {
@@ -584,3 +584,6 @@ int sm_downlink(sm_t *sm, uint32_t now_ms, const sm_pose_t *pose,
   sm->downlink_started = true;
   return dl->count;
 }
+/* The planner takes the protocol's class numbers as they are. */
+_Static_assert(PLANNER_CLASS_NONE == NAV_CLASS_NONE, "no-obstacle class");
+_Static_assert(PLANNER_CLASSES == NAV_CLASS_COLUMN + 1, "obstacle classes");

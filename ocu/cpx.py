@@ -163,6 +163,15 @@ class FrameFormat(enum.IntEnum):
     JPEG = 1
 
 
+#: Capture to the frame's last byte at the OCU, mean and sd, s, as measured on
+#: the AI-deck (paper Sec. IV-A; spec cpx.md). The stream carries no capture
+#: time, so the OCU estimates a frame's age from these means.
+CAPTURE_TO_ARRIVAL_S: dict[FrameFormat, tuple[float, float]] = {
+    FrameFormat.RAW: (0.326, 0.048),
+    FrameFormat.JPEG: (0.223, 0.054),
+}
+
+
 CPX_VERSION = 0
 
 _TARGET_OK = tuple(v in CPXTarget._value2member_map_ for v in range(8))

@@ -17,9 +17,16 @@ from ocu._firmware import ffi, lib
 T = TypeVar("T")
 
 
+def _py(value: Any) -> Any:
+    """A C field as a Python value: arrays become tuples."""
+    if isinstance(value, ffi.CData) and ffi.typeof(value).kind == "array":
+        return tuple(value)
+    return value
+
+
 def struct_to_dataclass(cls: type[T], cdata: Any) -> T:
     """Reads the fields of `cls` (named as in C) from a C struct."""
-    return cls(**{f.name: getattr(cdata, f.name) for f in dataclasses.fields(cls)})
+    return cls(**{f.name: _py(getattr(cdata, f.name)) for f in dataclasses.fields(cls)})
 
 
 def dataclass_to_struct(ctype: str, obj: Any) -> Any:
@@ -103,9 +110,26 @@ class Check(enum.IntFlag):
     ALL = lib.SM_CHECKS_ALL
 
 
+class PlannerMode(enum.IntEnum):
+    """planner_config_t.mode: the paper's Algorithm 2, or the guard (planner.h)."""
+
+    PAPER = lib.PLANNER_MODE_PAPER
+    GUARD = lib.PLANNER_MODE_GUARD
+
+
+def planner_mode(name: str) -> PlannerMode:
+    """'paper' or 'guard' (any case) as a PlannerMode; ValueError otherwise."""
+    try:
+        return PlannerMode[name.upper()]
+    except KeyError:
+        known = ", ".join(m.name.lower() for m in PlannerMode)
+        raise ValueError(f"unknown planner {name!r} (known: {known})") from None
+
+
 @dataclass(frozen=True)
 class PlannerConfig:
-    """The planner's parameters; `default()` reads the C defaults (the paper's)."""
+    """The planner's parameters; `default()` reads the C defaults (the paper's
+    mode; `default(PlannerMode.GUARD)` the guard's)."""
 
     k_vel: float
     alpha: float
@@ -117,14 +141,26 @@ class PlannerConfig:
     risk_min: float
     risk_max: float
     target_radius: float  # m
+    # Guard mode only.
+    mode: int  # PlannerMode
+    focal_px: float
+    class_width: tuple[float, ...]  # m, per class (cube, short, large, column)
+    class_depth: tuple[float, ...]  # m
+    class_height: tuple[float, ...]  # m
+    clearance_m: float
+    gate_m: float
+    k_stop: float  # 1/s
+    memory_ms: int
+    release_ms: int
+    forget_frames: int
 
     @classmethod
-    def default(cls) -> PlannerConfig:
+    def default(cls, mode: PlannerMode = PlannerMode.PAPER) -> PlannerConfig:
         cfg = ffi.new("planner_config_t *")
         lib.planner_config_default(cfg)
-        return struct_to_dataclass(cls, cfg)
+        return dataclasses.replace(struct_to_dataclass(cls, cfg), mode=int(mode))
 
-    def replace(self, **changes: float) -> PlannerConfig:
+    def replace(self, **changes: Any) -> PlannerConfig:
         return dataclasses.replace(self, **changes)
 
     def to_c(self) -> Any:
@@ -180,6 +216,34 @@ class Planner:
         if lib.planner_step(self._p, x, y, yaw_deg, out) != 0:
             raise ValueError(f"invalid pose ({x}, {y}, {yaw_deg})")
         return struct_to_dataclass(PlannerOutput, out)
+
+    # The calls the state machine makes (either mode).
+
+    def observe(
+        self,
+        cls: int,
+        box: tuple[float, float, float, float] = (0.0, 0.0, 0.0, 0.0),
+        img_w: float = 324.0,
+        img_h: float = 244.0,
+        capture_ms: int = 0,
+    ) -> None:
+        """cls: a class number or lib.PLANNER_CLASS_NONE."""
+        rc = lib.planner_observe(self._p, cls, *box, img_w, img_h, capture_ms & 0xFFFFFFFF)
+        if rc != 0:
+            raise ValueError(f"invalid observation: class {cls}, box {box} in {img_w}x{img_h}")
+
+    def record_pose(self, now_ms: int, x: float, y: float, yaw_deg: float) -> None:
+        lib.planner_record_pose(self._p, now_ms & 0xFFFFFFFF, x, y, yaw_deg)
+
+    def tick(self, now_ms: int, x: float, y: float, yaw_deg: float) -> PlannerOutput:
+        out = ffi.new("planner_output_t *")
+        if lib.planner_tick(self._p, now_ms & 0xFFFFFFFF, x, y, yaw_deg, out) != 0:
+            raise ValueError(f"invalid pose ({x}, {y}, {yaw_deg})")
+        return struct_to_dataclass(PlannerOutput, out)
+
+    def discs(self) -> list[tuple[float, float, float]]:
+        """Guard mode: the remembered obstacles, (x, y, radius) m."""
+        return [(d.x, d.y, d.radius) for d in self._p.guard.discs if d.active]
 
     @property
     def safety(self) -> float:

@@ -19,9 +19,9 @@ from typing import Generic, TypeVar
 
 import numpy as np
 
-from ocu.cpx import Frame
+from ocu.cpx import CAPTURE_TO_ARRIVAL_S, Frame, FrameFormat
 from ocu.detector import BoxDetection, Detector, best_detection
-from ocu.protocol import Detection, ObstacleClass, ProtocolError
+from ocu.protocol import AGE_UNKNOWN, Detection, ObstacleClass, ProtocolError
 from ocu.radio import LinkError, RadioLink
 from ocu.telemetry import EventKind, FrameRecord, RunLog, SentDetection
 
@@ -66,12 +66,25 @@ class LatestSlot(Generic[T]):
         return item
 
 
+def frame_age_ms(since_arrival_s: float, nominal_delay_s: float) -> int:
+    """DETECTION.age_ms: the stream's nominal capture-to-arrival delay
+    (CAPTURE_TO_ARRIVAL_S for a real deck) plus the OCU's own time since the
+    frame's last byte, in ms (below AGE_UNKNOWN)."""
+    age = max(nominal_delay_s, 0.0) + max(since_arrival_s, 0.0)
+    return min(round(age * 1000), AGE_UNKNOWN - 1)
+
+
 def to_message(
-    best: BoxDetection | None, frame_seq: int, capture_ms: int, width: int, height: int
+    best: BoxDetection | None,
+    frame_seq: int,
+    capture_ms: int,
+    width: int,
+    height: int,
+    age_ms: int = AGE_UNKNOWN,
 ) -> Detection:
     """The DETECTION message for the best box of a frame (or "no obstacle")."""
     if best is None:
-        return Detection.none(frame_seq, capture_ms, width, height)
+        return Detection.none(frame_seq, capture_ms, width, height, age_ms)
     return Detection(
         frame_seq=frame_seq,
         capture_ms=capture_ms,
@@ -83,6 +96,7 @@ def to_message(
         yM=min(max(best.yM, 0.0), height),
         img_w=width,
         img_h=height,
+        age_ms=age_ms,
     )
 
 
@@ -165,7 +179,10 @@ class DronePipeline:
             capture_ms = int(record.capture * 1000) & 0xFFFFFFFF
         height, width = np.shape(gray)[:2]
         try:
-            packet = to_message(best, self._frame_seq, capture_ms, width, height).serialize()
+            nominal_s = CAPTURE_TO_ARRIVAL_S[FrameFormat(frame.fmt)][0]
+            age_ms = frame_age_ms(self.clock() - frame.arrival, nominal_s)
+            message = to_message(best, self._frame_seq, capture_ms, width, height, age_ms)
+            packet = message.serialize()
         except ProtocolError as exc:  # a detector box that cannot travel: send nothing
             self.stats.detector_errors += 1
             log.error("drone %d: unsendable detection %s: %s", self.drone_id, best, exc)

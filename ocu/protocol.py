@@ -21,6 +21,7 @@ from typing import Any, ClassVar
 from ocu._firmware import ffi, lib
 
 __all__ = [
+    "AGE_UNKNOWN",
     "MTU",
     "PROTOCOL_VERSION",
     "WAYPOINTS_PER_CHUNK",
@@ -41,6 +42,7 @@ __all__ = [
 ]
 
 PROTOCOL_VERSION: int = lib.NAV_PROTOCOL_VERSION
+AGE_UNKNOWN: int = lib.NAV_AGE_UNKNOWN  # DETECTION.age_ms when the age is not known
 # The firmware crops app-channel packets longer than this.
 MTU: int = lib.NAV_MTU
 WAYPOINTS_PER_CHUNK: int = lib.NAV_WAYPOINTS_PER_CHUNK
@@ -152,14 +154,25 @@ class Detection:
     yM: float
     img_w: int  # image size, px (> 0 with a box)
     img_h: int
+    # u16, ms from capture to sending, the OCU's estimate (AGE_UNKNOWN: none)
+    age_ms: int = AGE_UNKNOWN
 
     TYPE: ClassVar[int] = lib.NAV_MSG_DETECTION
 
     @classmethod
-    def none(cls, frame_seq: int, capture_ms: int, img_w: int, img_h: int) -> Detection:
+    def none(
+        cls,
+        frame_seq: int,
+        capture_ms: int,
+        img_w: int,
+        img_h: int,
+        age_ms: int = AGE_UNKNOWN,
+    ) -> Detection:
         """A frame without an obstacle. It is still sent: the drone's
         perception failsafe counts frames, not obstacles."""
-        return cls(frame_seq, capture_ms, ObstacleClass.NONE, 0.0, 0.0, 0.0, 0.0, 0.0, img_w, img_h)
+        return cls(
+            frame_seq, capture_ms, ObstacleClass.NONE, 0.0, 0.0, 0.0, 0.0, 0.0, img_w, img_h, age_ms
+        )
 
     def serialize(self) -> bytes:
         """The packet's bytes; ProtocolError if the drone would reject it."""
@@ -176,6 +189,7 @@ class Detection:
             yM=self.yM,
             img_w=self.img_w,
             img_h=self.img_h,
+            age_ms=self.age_ms,
         )
         return _encode(lib.nav_encode_detection, m, "DETECTION")
 
@@ -194,6 +208,7 @@ class Detection:
             yM=m.yM,
             img_w=m.img_w,
             img_h=m.img_h,
+            age_ms=m.age_ms,
         )
 
 

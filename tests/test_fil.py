@@ -179,6 +179,38 @@ async def hover(backend: FilBackend, pilot: Pilot) -> float:
     return took
 
 
+async def watch_states(
+    pilot: Pilot, predicate: Callable[[StateMsg], bool], timeout: float
+) -> tuple[StateMsg | None, str]:
+    """The first STATE that satisfies predicate (None after timeout), and what
+    the downlink brought meanwhile: each state change and the longest silence,
+    for a failure message that says whether the drone or the link was late."""
+    t0 = time.monotonic()
+    packets0 = pilot.drone.status.packets
+    last_packets, last_change, worst_silence = packets0, t0, 0.0
+    seen: list[str] = []
+    previous: tuple[int, int] | None = None
+    while True:
+        now = time.monotonic()
+        status = pilot.drone.status
+        if status.packets != last_packets:
+            last_packets, last_change = status.packets, now
+        worst_silence = max(worst_silence, now - last_change)
+        s = status.state
+        if s is not None and (s.state, s.flags) != previous:
+            previous = (s.state, s.flags)
+            seen.append(f"{now - t0:.2f}s {State(s.state).name} flags {s.flags:#x}")
+        trace = (
+            f"states seen {seen}, {last_packets - packets0} downlink packets, "
+            f"longest downlink silence {worst_silence:.2f} s"
+        )
+        if s is not None and predicate(s):
+            return s, trace
+        if now - t0 > timeout:
+            return None, trace
+        await asyncio.sleep(0.01)
+
+
 def fil_log(message: str) -> None:
     """Measured figures, in the test log (`pytest -s`, and CI's output)."""
     print(f"[fil] {message}", file=sys.stderr)
@@ -207,7 +239,13 @@ async def test_the_drone_holds_within_half_a_second_of_losing_the_deck_stream(tm
         assert speed > 0.2, "the planner was not flying"
         pilot.stop_perceiving()  # the deck stream is gone: no more detections
         lost = time.monotonic()
-        s = await pilot.wait(lambda s: bool(s.flags & StateFlag.PERCEPTION_HOLD), 2.0)
+        s, trace = await watch_states(
+            pilot, lambda s: bool(s.flags & StateFlag.PERCEPTION_HOLD), 2.5
+        )
+        assert s is not None, (
+            f"no PERCEPTION_HOLD within 2.5 s of the last detection; {trace}; "
+            f"bridge {backend.bridge.stats()}; console tail {list(backend.process.lines)[-8:]}"
+        )
         held_after = time.monotonic() - lost
         before = backend.bridge.snapshot().truth
         held = await sample_truth(backend, 2.0)

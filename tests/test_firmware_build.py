@@ -20,8 +20,11 @@ import pytest
 from tests.conftest import ROOT, VECTORS
 
 FIRMWARE = ROOT / "firmware_app"
-FLASH_BUDGET = 6144  # bytes: planner + state machine + protocol
-STATE_BUDGET = 512  # bytes: sizeof(sm_t), which holds the planner
+# Both planner modes. The guard mode added about 4 KiB of code and 430 B of
+# state (its obstacle memory and pose history) to the paper mode's 5.8 KiB and
+# 480 B; the STM32F405 has 1 MiB of flash and 192 KiB of RAM.
+FLASH_BUDGET = 12288  # bytes: planner + state machine + protocol
+STATE_BUDGET = 1024  # bytes: sizeof(sm_t), which holds the planner
 STEP_BUDGET = 3000  # instructions per planner_step, median
 
 pytestmark = pytest.mark.integration

@@ -47,7 +47,7 @@ def test_every_vector_matches(planner_vectors):
     mismatches = []
     checked = 0
     for si, scenario in enumerate(planner_vectors["scenarios"]):
-        planner = Planner(PlannerConfig(**scenario["config"]))
+        planner = Planner(PlannerConfig.default().replace(**scenario["config"]))
         wp = scenario["waypoints"]
         planner.set_waypoints(list(zip(wp[0::2], wp[1::2], strict=True)))
         for ci, call in enumerate(scenario["calls"]):

@@ -40,12 +40,13 @@ pytestmark = pytest.mark.unit
 # -0.5 = 000000bf, 2.0 = 00000040, 0.25 = 0000803e, 1.5 = 0000c03f,
 # 10.0 = 00002041, 90.0 = 0000b442.
 
-COMMAND_HEX = "01 01 3412 01 0000003f"
+COMMAND_HEX = "01 02 3412 01 0000003f"
 COMMAND = Command(seq=0x1234, command=CommandKind.TAKEOFF, arg=0.5)
 
 # score 1.0 -> 0xffff; box in 1/8 px: 10.5 -> 84, 20.25 -> 162, 100.125 -> 801,
 # 200.0 -> 1600; image 324 x 244.
-DETECTION_HEX = "02 01 04030201 0d0c0b0a 02 ffff 5400 a200 2103 4006 4401 f400"
+# age 0x0140 = 320 ms.
+DETECTION_HEX = "02 02 04030201 0d0c0b0a 02 ffff 5400 a200 2103 4006 4401 f400 4001"
 DETECTION = Detection(
     frame_seq=0x01020304,
     capture_ms=0x0A0B0C0D,
@@ -57,15 +58,17 @@ DETECTION = Detection(
     yM=200.0,
     img_w=324,
     img_h=244,
+    age_ms=320,
 )
 
-DETECTION_NONE_HEX = "02 01 07000000 00000000 ff 0000 0000 0000 0000 0000 4401 f400"
+# No age: NAV_AGE_UNKNOWN.
+DETECTION_NONE_HEX = "02 02 07000000 00000000 ff 0000 0000 0000 0000 0000 4401 f400 ffff"
 DETECTION_NONE = Detection.none(frame_seq=7, capture_ms=0, img_w=324, img_h=244)
 
-WAYPOINTS_HEX = "03 01 05 07 03 02 0000803f 000080bf 00000040 0000003f"
+WAYPOINTS_HEX = "03 02 05 07 03 02 0000803f 000080bf 00000040 0000003f"
 WAYPOINTS = Waypoints(plan_id=5, total=7, first=3, points=((1.0, -1.0), (2.0, 0.5)))
 
-STATE_HEX = "81 01 02 04 0201 01 03 05 3412 01 05 0900 44332211"
+STATE_HEX = "81 02 02 04 0201 01 03 05 3412 01 05 0900 44332211"
 STATE = State(
     state=2,
     event=4,
@@ -80,10 +83,10 @@ STATE = State(
     time_ms=0x11223344,
 )
 
-POSE_HEX = "82 01 e8030000 0000803f 000000bf 0000803e 0000b442"
+POSE_HEX = "82 02 e8030000 0000803f 000000bf 0000803e 0000b442"
 POSE = Pose(time_ms=1000, x=1.0, y=-0.5, z=0.25, yaw_deg=90.0)
 
-PLAN_HEX = "83 01 e8030000 2a000000 0000003f 00002041 0000c03f 0000803e 00000000"
+PLAN_HEX = "83 02 e8030000 2a000000 0000003f 00002041 0000c03f 0000803e 00000000"
 PLAN = Plan(
     time_ms=1000, frame_seq=42, v_forward=0.5, yaw_rate=10.0, safety=1.5, v_rep=0.25, risk=0.0
 )
@@ -194,7 +197,7 @@ def test_largest_messages_fill_the_mtu_exactly():
 
 def test_lengths_match_the_header():
     assert len(COMMAND.serialize()) == lib.NAV_LEN_COMMAND == 9
-    assert len(DETECTION.serialize()) == lib.NAV_LEN_DETECTION == 25
+    assert len(DETECTION.serialize()) == lib.NAV_LEN_DETECTION == 27
     assert len(STATE.serialize()) == lib.NAV_LEN_STATE == 19
     assert len(POSE.serialize()) == lib.NAV_LEN_POSE == 22
     assert len(PLAN.serialize()) == lib.NAV_LEN_PLAN == 30
@@ -262,7 +265,7 @@ def test_dispatch_refuses_an_empty_packet():
 
 def test_protocol_error_is_a_value_error_with_a_name():
     with pytest.raises(ValueError, match="NAV_ERR_VERSION") as info:
-        State.parse(b"\x81\x02" + bytes(17))
+        State.parse(b"\x81\x03" + bytes(17))
     assert isinstance(info.value, ProtocolError)
     assert (info.value.code, info.value.name) == (lib.NAV_ERR_VERSION, "NAV_ERR_VERSION")
 
@@ -292,7 +295,7 @@ def test_one_extra_byte_is_a_length_error(message, hex_text, parse, decoder, cty
 @pytest.mark.parametrize(
     ("message", "hex_text", "parse", "decoder", "ctype", "floats"), CASES, ids=IDS
 )
-@pytest.mark.parametrize("version", [0, 2, 255])
+@pytest.mark.parametrize("version", [0, 1, 3, 255])
 def test_other_version_is_refused(message, hex_text, parse, decoder, ctype, floats, version):
     data = bytearray(packet(hex_text))
     data[1] = version
@@ -366,9 +369,11 @@ def test_command_argument_range(command, arg, ok):
         assert serialize_error(Command(1, command, arg)) == lib.NAV_ERR_VALUE
 
 
-def detection_bytes(cls: int, score: int, box: tuple[int, int, int, int], w: int, h: int) -> bytes:
+def detection_bytes(
+    cls: int, score: int, box: tuple[int, int, int, int], w: int, h: int, age: int = 100
+) -> bytes:
     return bytes([lib.NAV_MSG_DETECTION, lib.NAV_PROTOCOL_VERSION]) + struct.pack(
-        "<IIBH4HHH", 9, 0, cls, score, *box, w, h
+        "<IIBH4HHHH", 9, 0, cls, score, *box, w, h, age
     )
 
 
@@ -421,7 +426,7 @@ def test_none_with_a_score_or_box_is_refused(field):
 
 def test_none_allows_any_image_size():
     data = detection_bytes(ObstacleClass.NONE, 0, (0, 0, 0, 0), 0, 0)
-    assert Detection.parse(data) == Detection.none(9, 0, 0, 0)
+    assert Detection.parse(data) == Detection.none(9, 0, 0, 0, age_ms=100)
 
 
 @pytest.mark.parametrize("cls", [4, 100, 254])
@@ -519,7 +524,7 @@ ENCODERS = [
         lib.nav_encode_detection,
         "nav_detection_t *",
         {"obstacle_class": 255, "img_w": 1, "img_h": 1},
-        25,
+        27,
     ),
     (lib.nav_encode_waypoints, "nav_waypoints_t *", {"total": 1, "count": 1}, 14),
     (lib.nav_encode_state, "nav_state_t *", {}, 19),

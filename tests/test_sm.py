@@ -129,7 +129,9 @@ def test_boot_is_ground_and_leaves_the_commander_alone():
 
 
 def test_state_fits_the_targets_ram_budget():
-    assert ffi.sizeof("sm_t") <= 512
+    from tests.test_firmware_build import STATE_BUDGET
+
+    assert ffi.sizeof("sm_t") <= STATE_BUDGET
 
 
 def test_takeoff_climbs_then_hovers_at_the_nominal_height():

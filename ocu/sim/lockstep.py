@@ -24,7 +24,7 @@ from ocu.cpx import FrameFormat
 from ocu.detector import Detector, best_detection
 from ocu.firmware import Event, PlannerConfig, State, StateMachine
 from ocu.onboard import TICK_MS, OnboardApp
-from ocu.pipeline import to_message
+from ocu.pipeline import frame_age_ms, to_message
 from ocu.protocol import Command, CommandKind, waypoint_chunks
 from ocu.sim.camera import Camera, CameraConfig, CameraPose, Render
 from ocu.sim.drone import DroneParams, SimDrone
@@ -169,7 +169,11 @@ def run_lockstep(
             else:
                 dets = detector.detect(rendered.image)
             detector_free_s = max(next_frame.arrival_s, detector_free_s) + cfg.inference_s
-            msg = to_message(best_detection(dets), frames, 0, w, h)
+            # The OCU's estimate of the frame's age, as the pipeline makes it
+            # (the nominal delay of this stream, not the one drawn).
+            since = detector_free_s - next_frame.arrival_s
+            age_ms = frame_age_ms(since, cfg.link_timing().delay_mean_s)
+            msg = to_message(best_detection(dets), frames, 0, w, h, age_ms)
             deliver(detector_free_s + cfg.uplink_latency_s, msg.serialize())
             sent += 1
             next_frame = next(schedule)

@@ -22,11 +22,11 @@ from collections.abc import Iterator
 from dataclasses import dataclass, replace
 from typing import Any
 
-from ocu.cpx import FrameFormat
+from ocu.cpx import CAPTURE_TO_ARRIVAL_S, FrameFormat
 
 # Paper Sec. IV-A: capture-to-OCU delay, mean and sd, s.
-RAW_DELAY = (0.326, 0.048)
-JPEG_DELAY = (0.223, 0.054)
+RAW_DELAY = CAPTURE_TO_ARRIVAL_S[FrameFormat.RAW]
+JPEG_DELAY = CAPTURE_TO_ARRIVAL_S[FrameFormat.JPEG]
 # ~8 frames/s in both modes.
 FRAME_INTERVAL_S = 0.120
 

@@ -35,7 +35,16 @@ LOG_VARIABLES: tuple[tuple[str, str], ...] = (
     ("nanonav.checks", "uint8_t"),
 )
 #: The simulation's planner settings that the app takes as PARAM values.
-PARAMS_FROM_PLANNER = ("k_vel", "margin_px", "alpha", "beta", "v_max")
+# PlannerConfig field -> nanonav PARAM name (where they differ).
+PARAMS_FROM_PLANNER = {
+    "k_vel": "k_vel",
+    "margin_px": "margin_px",
+    "alpha": "alpha",
+    "beta": "beta",
+    "v_max": "v_max",
+    "mode": "mode",
+    "clearance_m": "clearance",
+}
 CACHE_DIR = Path(__file__).resolve().parents[3] / "build" / "fil" / "cflib-cache"
 
 
@@ -53,7 +62,10 @@ class FirmwareClient:
     ) -> None:
         self.uri = uri
         self.csv_path = Path(csv_path)
-        self.params = {f"nanonav.{k}": float(v) for k, v in (params or {}).items()}
+        # An integer PARAM (mode) must be sent as "1", not "1.0": cflib int()s it.
+        self.params = {
+            f"nanonav.{k}": v if isinstance(v, int) else float(v) for k, v in (params or {}).items()
+        }
         self.period_ms = period_ms
         self.cache_dir = cache_dir
         self.rows = 0
