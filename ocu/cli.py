@@ -11,9 +11,12 @@ import sys
 import textwrap
 from collections.abc import Coroutine
 from pathlib import Path
-from typing import Any, TypeVar
+from typing import TYPE_CHECKING, Any, TypeVar
 
 from ocu import __version__
+
+if TYPE_CHECKING:
+    from ocu.sim.bench import BenchConfig, FlightRecord
 
 log = logging.getLogger("ocu.cli")
 T = TypeVar("T")
@@ -408,6 +411,62 @@ def _cmd_experiment(args: argparse.Namespace) -> int:
     return 0
 
 
+def _stall_range(text: str) -> tuple[float, float]:
+    """argparse type of bench's --deck-stall: 'MIN-MAX' seconds, 0 < MIN <= MAX."""
+    parts = text.split("-")
+    if len(parts) != 2:
+        raise argparse.ArgumentTypeError(f"{text!r} is not a range MIN-MAX in seconds (e.g. 0.5-2)")
+    lo, hi = (_finite(p) for p in parts)
+    if lo <= 0:
+        raise argparse.ArgumentTypeError(f"{text!r}: the shortest stall must be > 0 s")
+    if lo > hi:
+        raise argparse.ArgumentTypeError(f"{text!r}: the shortest stall is longer than the longest")
+    return lo, hi
+
+
+def _probability(text: str) -> float:
+    value = _finite(text)
+    if not 0.0 <= value <= 1.0:
+        raise argparse.ArgumentTypeError(f"{text!r} is not a probability in 0..1")
+    return value
+
+
+def _bench_configs(args: argparse.Namespace) -> list[BenchConfig]:
+    """One BenchConfig per --planner, in the order given; ValueError says why not."""
+    from ocu.sim import bench
+    from ocu.sim.oracle import OracleErrors
+
+    planners = list(dict.fromkeys(args.planner or ["paper"]))
+    unknown = [p for p in planners if p not in bench.PLANNERS]
+    if unknown:
+        raise ValueError(f"unknown planner {unknown[0]!r} (known: {', '.join(bench.PLANNERS)})")
+    if args.margin_px is not None and "paper" not in planners:
+        raise ValueError("--margin-px is the paper planner's (the guard inflates in metres)")
+    errors = OracleErrors(
+        box_noise_px=args.oracle_noise,
+        miss_rate=args.oracle_miss,
+        false_positive_rate=args.false_alarms,
+    )
+    if args.detector != "oracle" and errors != OracleErrors():
+        raise ValueError(
+            "--oracle-noise, --oracle-miss and --false-alarms imitate a detector on the "
+            f"oracle's truth: not with --detector {args.detector}"
+        )
+    cfgs = [
+        bench.BenchConfig(
+            detector=args.detector,
+            oracle=errors,
+            fmt=_format(args.format),
+            k_vel=args.k_vel,
+            margin_px=args.margin_px if planner == "paper" else None,
+            planner=planner,
+            deck_stall_s=args.deck_stall,
+        )
+        for planner in planners
+    ]
+    return cfgs
+
+
 def _cmd_bench(args: argparse.Namespace) -> int:
     import os
     import time
@@ -416,54 +475,54 @@ def _cmd_bench(args: argparse.Namespace) -> int:
 
     from ocu.detector import DetectorError
     from ocu.sim import bench
-    from ocu.sim.oracle import OracleErrors
     from ocu.sim.world import ScenarioError, load_scenario
 
     if args.list:
         for fam in bench.FAMILIES.values():
             print(f"{fam.name:8s} {fam.summary}")
         return 0
-    if args.planner not in bench.PLANNERS:
-        print(
-            f"nanonav bench: unknown planner {args.planner!r} (known: {', '.join(bench.PLANNERS)})"
-        )
-        return 2
     unknown = [f for f in args.family or [] if f not in bench.FAMILIES]
     if unknown:
         print(f"nanonav bench: unknown family {unknown[0]!r} (known: {', '.join(bench.FAMILIES)})")
         return 2
     try:
-        errors = OracleErrors(box_noise_px=args.oracle_noise, miss_rate=args.oracle_miss)
-        cfg = bench.BenchConfig(
-            detector=args.detector,
-            oracle=errors,
-            fmt=_format(args.format),
-            k_vel=args.k_vel,
-            margin_px=args.margin_px,
-            planner=args.planner,
-        )
+        cfgs = _bench_configs(args)
         bench.make_detector(args.detector)  # a bad model fails here, not in every worker
         families = args.family or ([] if args.scenario else list(bench.FAMILIES))
+        scenarios = [load_scenario(s) for s in args.scenario or []]
         jobs = bench.family_jobs(families, args.runs, args.seed) + bench.scenario_jobs(
-            [load_scenario(s) for s in args.scenario or []], args.runs, args.seed
+            scenarios, args.runs, args.seed
         )
     except (OSError, ValueError, DetectorError, ScenarioError) as exc:
         print(f"nanonav bench: {one_line(exc)}")
         return 2
     workers = args.jobs or os.cpu_count() or 1
+    planners = " and ".join(c.planner for c in cfgs)
     t0 = time.perf_counter()
-    with tqdm(total=len(jobs), desc=f"bench ({args.detector})", unit="flight") as bar:
-        records = bench.run_bench(jobs, cfg, workers, on_record=lambda r: bar.update(1))
+    records: list[FlightRecord] = []
+    with tqdm(total=len(jobs) * len(cfgs), desc=f"bench ({planners})", unit="flight") as bar:
+        for cfg in cfgs:
+            records += bench.run_bench(jobs, cfg, workers, on_record=lambda r: bar.update(1))
     wall = time.perf_counter() - t0
+    margin = next((c.header()["margin_px"] for c in cfgs if c.planner == "paper"), None)
     table = bench.format_table(
         records,
-        f"Navigation benchmark, planner {args.planner}, {args.detector} detector, "
-        f"{args.format.upper()} timing, k_vel {args.k_vel:g}, margin {args.margin_px:g} px, "
-        f"{args.runs} seeds from {args.seed}: {len(records)} flights in {wall:.1f} s "
+        f"Navigation benchmark, planner {planners}, {cfgs[0].condition()}, "
+        f"k_vel {args.k_vel:g}"
+        + ("" if margin is None else f", paper margin {margin:g} px")
+        + f", {args.runs} seeds from {args.seed}: {len(records)} flights in {wall:.1f} s "
         f"({workers} processes)",
     )
     print(table)
-    path = bench.save(records, args.out)
+    header = {
+        "configs": [c.header() for c in cfgs],
+        "families": families,
+        "scenarios": [sc.name for sc in scenarios],
+        "runs": args.runs,
+        "seed0": args.seed,
+        "wall_s": round(wall, 1),
+    }
+    path = bench.save(records, args.out, header)
     (args.out / "table.md").write_text(table + "\n")
     plots = bench.plot(records, jobs, args.out)
     print(f"results: {path}, {args.out / 'table.md'}, " + ", ".join(map(str, plots)))
@@ -689,7 +748,8 @@ def build_parser() -> argparse.ArgumentParser:
         description=textwrap.fill(
             "Generates scenarios of each family from seeds (see --list) and flies them in "
             "the deterministic lockstep simulator, spread over processes; prints outcomes "
-            "per family and writes results.json (one record per flight), table.md and plots.",
+            "per planner and family and writes results.json (a header with the configs, then "
+            "one record per flight), table.md and plots.",
             width=78,
         ),
     )
@@ -700,7 +760,12 @@ def build_parser() -> argparse.ArgumentParser:
     )
     bn.add_argument("--family", action="append", help="a family to fly (repeatable; default: all)")
     bn.add_argument(
-        "--planner", default="paper", help="the planner: 'paper' (the onboard C's; the only one)"
+        "--planner",
+        action="append",
+        metavar="NAME",
+        help="the onboard planner: 'paper' (the paper's, default) or 'guard'; repeat it "
+        "(--planner paper --planner guard) to fly each on the same scenarios and seeds: "
+        "every record names its planner, and the table compares their completion times",
     )
     bn.add_argument(
         "--detector",
@@ -708,15 +773,44 @@ def build_parser() -> argparse.ArgumentParser:
         help="'oracle' (the renderer's truth, default), 'model' (the shipped ONNX model), "
         "or an ONNX model file",
     )
-    bn.add_argument("--oracle-noise", type=float, default=0.0, help="oracle box jitter, px")
-    bn.add_argument("--oracle-miss", type=float, default=0.0, help="oracle miss rate, 0..1")
+    bn.add_argument(
+        "--oracle-noise",
+        type=nonnegative_float,
+        default=0.0,
+        metavar="PX",
+        help="oracle only: sd of each box edge's jitter, px (0)",
+    )
+    bn.add_argument(
+        "--oracle-miss",
+        type=_probability,
+        default=0.0,
+        metavar="P",
+        help="oracle only: probability that a visible obstacle goes unreported (0)",
+    )
+    bn.add_argument(
+        "--false-alarms",
+        type=_probability,
+        default=0.0,
+        metavar="P",
+        help="oracle only: probability per frame of one spurious box, placed at random (0)",
+    )
+    bn.add_argument(
+        "--deck-stall",
+        type=_stall_range,
+        default=None,
+        metavar="MIN-MAX",
+        help="one AI-deck outage per flight (any detector), from the first tick the "
+        "planner reports risk > 0; its length drawn per scenario and seed uniformly in "
+        "MIN-MAX seconds (e.g. 0.5-2; 1-1 for exactly 1 s)",
+    )
     bn.add_argument("--format", choices=["raw", "jpeg"], default="raw", help="link timing")
     bn.add_argument("--k-vel", type=float, default=1.5, help="repulsion strength (1.5)")
     bn.add_argument(
         "--margin-px",
         type=_margin,
-        default=paper_margin_px,
-        help=f"the planner's box inflation on each side, px ({paper_margin_px:g}, the paper's)",
+        default=None,
+        help=f"the paper planner's box inflation on each side, px ({paper_margin_px:g}, the "
+        "paper's); the guard inflates in metres and takes none",
     )
     bn.add_argument("--runs", type=positive_int, default=20, help="seeds per family (20)")
     bn.add_argument("--seed", type=int, default=0, help="first seed (0)")

@@ -3,13 +3,16 @@
 from __future__ import annotations
 
 import json
+from dataclasses import replace
 
 import pytest
 
 from ocu.cli import main
+from ocu.firmware import PlannerConfig, PlannerMode
 from ocu.protocol import ObstacleClass
 from ocu.sim import bench
 from ocu.sim.lockstep import run_lockstep
+from ocu.sim.oracle import OracleErrors
 from ocu.sim.world import Obstacle, paper_scenario
 
 pytestmark = pytest.mark.unit
@@ -26,6 +29,8 @@ FIELDS = {
     "path_m",
     "closest_m",
     "final_error_m",
+    "deck_stall_s",
+    "deck_outage",
 }
 
 
@@ -66,8 +71,13 @@ def test_bench_across_processes_matches_direct_runs(tmp_path, capsys):
     argv = ["bench", "--family", "head-on", "--family", "gap", "--runs", "2"]
     assert main([*argv, "--jobs", "2", "--out", str(out)]) == 0
     printed = capsys.readouterr().out
-    assert "| head-on | 2 |" in printed and "| gap | 2 |" in printed
-    records = json.loads((out / "results.json").read_text())
+    assert "| paper | head-on | 2 |" in printed and "| paper | gap | 2 |" in printed
+    assert "Completion time" not in printed  # one planner: nothing to compare
+    doc = json.loads((out / "results.json").read_text())
+    (config,) = doc["header"]["configs"]
+    assert config["planner"] == "paper" and config["deck_stall_s"] is None
+    assert config["margin_px"] == PlannerConfig.default().margin_px  # the paper's
+    records = doc["records"]
     assert len(records) == 4
     assert (out / "success.png").is_file() and (out / "paths_gap.png").is_file()
     cfg = bench.BenchConfig()
@@ -101,9 +111,13 @@ def test_cli_lists_families(capsys):
 @pytest.mark.parametrize(
     ("argv", "message"),
     [
-        (["--planner", "guard"], "unknown planner 'guard' (known: paper)"),
+        (["--planner", "astar"], "unknown planner 'astar' (known: paper, guard)"),
         (["--family", "maze"], "unknown family 'maze'"),
         (["--scenario", "nowhere"], "no scenario file"),
+        (["--planner", "guard", "--margin-px", "30"], "--margin-px is the paper planner's"),
+        (["--detector", "model", "--oracle-noise", "3"], "not with --detector model"),
+        (["--detector", "model", "--oracle-miss", "0.2"], "not with --detector model"),
+        (["--detector", "model", "--false-alarms", "0.1"], "not with --detector model"),
     ],
 )
 def test_cli_refuses_bad_choices_in_one_line(argv, message, capsys):
@@ -113,6 +127,167 @@ def test_cli_refuses_bad_choices_in_one_line(argv, message, capsys):
     assert message in out
 
 
-def test_unknown_planner_is_refused_by_the_config_too():
+@pytest.mark.parametrize(
+    ("value", "message"),
+    [
+        ("2-1", "the shortest stall is longer than the longest"),
+        ("0-1", "the shortest stall must be > 0 s"),
+        ("1", "is not a range MIN-MAX"),
+        ("1-2-3", "is not a range MIN-MAX"),
+        ("a-2", "is not a number"),
+        ("1-inf", "is not a finite number"),
+    ],
+)
+def test_cli_rejects_a_bad_deck_stall_range(value, message, capsys):
+    with pytest.raises(SystemExit) as exc:
+        main(["bench", "--deck-stall", value])
+    assert exc.value.code == 2
+    assert message in capsys.readouterr().err
+
+
+@pytest.mark.parametrize("option", ["--oracle-miss", "--false-alarms"])
+def test_cli_rejects_a_probability_out_of_range(option, capsys):
+    with pytest.raises(SystemExit) as exc:
+        main(["bench", option, "1.5"])
+    assert exc.value.code == 2
+    assert "not a probability in 0..1" in capsys.readouterr().err
+
+
+def test_the_config_refuses_what_it_cannot_fly():
     with pytest.raises(ValueError, match="unknown planner"):
-        bench.BenchConfig(planner="guard")
+        bench.BenchConfig(planner="astar")
+    with pytest.raises(ValueError, match="margin_px is the paper planner's"):
+        bench.BenchConfig(planner="guard", margin_px=30.0)
+    with pytest.raises(ValueError, match="not with detector 'model'"):
+        bench.BenchConfig(detector="model", oracle=OracleErrors(miss_rate=0.2))
+    with pytest.raises(ValueError, match="0 < shortest <= longest"):
+        bench.BenchConfig(deck_stall_s=(2.0, 1.0))
+    # A deck stall is no oracle error: the learned detector meets it too.
+    assert bench.BenchConfig(detector="model", deck_stall_s=(0.5, 2.0)).deck_stall_s
+
+
+def test_planners_select_the_c_mode_and_the_margin_is_the_papers_alone():
+    job = bench.family_jobs(["head-on"], 1)[0]
+    paper = dict(bench.run_config(job, bench.BenchConfig(margin_px=30.0)).planner)
+    assert paper == {"mode": PlannerMode.PAPER, "margin_px": 30.0}
+    guard = dict(bench.run_config(job, bench.BenchConfig(planner="guard")).planner)
+    assert guard == {"mode": PlannerMode.GUARD}
+    assert bench.BenchConfig(planner="guard").header()["margin_px"] is None
+
+
+def test_deck_stall_is_drawn_per_seed_in_its_range_and_happens_in_flight():
+    cfg = bench.BenchConfig(deck_stall_s=(0.5, 1.0))
+    jobs = bench.family_jobs(["head-on"], 6)
+    lengths = [bench.stall_length(j, cfg) for j in jobs]
+    assert all(0.5 <= s <= 1.0 for s in lengths) and len(set(lengths)) > 1
+    assert lengths == [bench.stall_length(j, cfg) for j in jobs]  # same seed, same stall
+    guard = replace(cfg, planner="guard")
+    assert lengths == [bench.stall_length(j, guard) for j in jobs]  # planners meet the same
+    assert bench.stall_length(jobs[0], bench.BenchConfig()) == 0.0
+    rec = bench.fly(jobs[0], cfg, None)
+    assert rec.deck_stall_s == lengths[0] and rec.deck_outage
+    events = run_lockstep(bench.run_config(jobs[0], cfg)).events
+    assert [name for _, name in events].count("DECK_OUTAGE") == 1
+    assert not bench.fly(jobs[0], bench.BenchConfig(), None).deck_outage
+
+
+def test_false_alarms_send_boxes_in_an_empty_room():
+    # No obstacle: a perfect oracle reports nothing, so the planner never sees a
+    # risk and the stall (which waits for one) never starts; one spurious box a
+    # frame makes it react.
+    empty = replace(paper_scenario(), name="empty", obstacles=())
+    job = bench.Job(empty, "scenario", 0)
+    stall = bench.BenchConfig(deck_stall_s=(0.2, 0.2))
+    alarms = replace(stall, oracle=OracleErrors(false_positive_rate=1.0))
+    assert bench.run_config(job, alarms).oracle.false_positive_rate == 1.0
+    quiet, haunted = bench.fly(job, stall, None), bench.fly(job, alarms, None)
+    assert not quiet.deck_outage and haunted.deck_outage
+    assert haunted.path_m != pytest.approx(quiet.path_m, abs=1e-3)
+    assert haunted == bench.fly(job, alarms, None)  # deterministic per seed
+
+
+def test_bench_flies_both_planners_and_records_the_faults(tmp_path, capsys):
+    out = tmp_path / "bench"
+    argv = ["bench", "--family", "gap", "--runs", "1", "--jobs", "1", "--out", str(out)]
+    faults = ["--deck-stall", "0.5-1", "--false-alarms", "0.1", "--oracle-noise", "1"]
+    assert main([*argv, "--planner", "paper", "--planner", "guard", *faults]) == 0
+    printed = capsys.readouterr().out
+    assert "| paper | gap | 1 |" in printed and "| guard | gap | 1 |" in printed
+    assert "Completion time on the flights both complete, guard / paper" in printed
+    doc = json.loads((out / "results.json").read_text())
+    configs = doc["header"]["configs"]
+    assert [c["planner"] for c in configs] == ["paper", "guard"]
+    for c in configs:
+        assert c["deck_stall_s"] == [0.5, 1.0]
+        assert c["oracle"]["false_positive_rate"] == 0.1
+        assert c["oracle"]["box_noise_px"] == 1.0
+    paper, guard = doc["records"]
+    assert (paper["planner"], guard["planner"]) == ("paper", "guard")
+    assert paper["deck_stall_s"] == guard["deck_stall_s"]
+    job = bench.family_jobs(["gap"], 1)[0]
+    cfg = bench.BenchConfig(
+        planner="guard",
+        oracle=OracleErrors(box_noise_px=1.0, false_positive_rate=0.1),
+        deck_stall_s=(0.5, 1.0),
+    )
+    direct = run_lockstep(bench.run_config(job, cfg))
+    assert guard["path_m"] == pytest.approx(direct.path_m, abs=1e-9)
+    assert guard["path_m"] != pytest.approx(paper["path_m"], abs=1e-3)  # another planner
+
+
+def _record(planner, seed, outcome="success", time_s=5.0, family="gap", detector="oracle"):
+    return bench.FlightRecord(
+        scenario=f"{family}-{seed}",
+        family=family,
+        seed=seed,
+        planner=planner,
+        detector=detector,
+        format="raw",
+        outcome=outcome,
+        time_s=time_s,
+        path_m=4.0,
+        closest_m=0.2,
+        final_error_m=0.1,
+        deck_stall_s=0.0,
+        deck_outage=False,
+        truth_path=[],
+    )
+
+
+def test_completion_times_are_compared_over_flights_both_complete():
+    records = [
+        _record("paper", 0, time_s=5.0),
+        _record("guard", 0, time_s=6.0),
+        _record("paper", 1, time_s=4.0),
+        _record("guard", 1, time_s=7.0),
+        # Only one completes: left out, whichever it is.
+        _record("paper", 2, time_s=1.0),
+        _record("guard", 2, "collision", time_s=2.0),
+        _record("paper", 3, "timeout", time_s=60.0),
+        _record("guard", 3, time_s=9.0),
+        # No partner of the same detector: left out.
+        _record("guard", 0, time_s=30.0, detector="model"),
+    ]
+    c = bench.compare_times(records)
+    assert (c.pairs, c.baseline_s, c.planner_s) == (2, 4.5, 6.5)
+    assert c.ratio == pytest.approx(6.5 / 4.5)
+    assert bench.compare_times(records[:1]).ratio is None
+    with pytest.raises(ValueError, match="two guard records"):
+        bench.compare_times([*records, _record("guard", 0)])
+    table = bench.format_table(records)
+    assert "| gap | 2 | 4.50 | 6.50 | 1.444 |" in table
+    assert "| guard | gap | 5 | 4 (80 %) | 1 | 0 | 0 |" in table
+    assert "Completion time" not in bench.format_table(records[:1])
+
+
+def test_summary_has_a_row_per_configuration():
+    rows = [
+        ("paper, oracle RAW", [_record("paper", 0), _record("paper", 1, "collision")]),
+        ("guard, oracle RAW", [_record("guard", 0, "timeout")]),
+        ("nothing", []),
+    ]
+    lines = bench.format_summary(rows).splitlines()
+    assert lines[0].startswith("| configuration | runs | success |")
+    assert lines[2].startswith("| paper, oracle RAW | 2 | 1 (50 %) | 1 | 0 | 0 | 5.00 |")
+    assert lines[3].startswith("| guard, oracle RAW | 1 | 0 (0 %) | 0 | 0 | 1 | - |")
+    assert len(lines) == 4  # no row for no records

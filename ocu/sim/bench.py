@@ -11,7 +11,10 @@ occupancy grid); an invalid one is drawn again from the next sub-seed.
 `run_bench` flies a list of `Job`s (a scenario and a seed) with one `BenchConfig`,
 spread over worker processes ("spawn": each builds its own detector), and
 returns one `FlightRecord` per flight, in the jobs' order. A flight is
-deterministic for its config and seed, whichever process flies it.
+deterministic for its config and seed, whichever process flies it, faults
+included: the oracle's errors draw from the flight's seed, and a deck stall's
+length from the scenario and the seed (not the planner, so two planners flown
+on the same seed meet the same stall).
 """
 
 from __future__ import annotations
@@ -60,10 +63,16 @@ __all__ = [
     "Family",
     "FlightRecord",
     "Job",
+    "TimeComparison",
+    "compare_times",
     "family_jobs",
+    "format_comparison",
+    "format_summary",
+    "format_table",
     "layout_problems",
     "run_bench",
     "scenario_jobs",
+    "stall_length",
 ]
 
 #: m, how far the start and the waypoints stay from any obstacle or clutter.
@@ -74,7 +83,10 @@ GRID_INFLATION_M = DRONE_RADIUS + 0.1
 #: Candidates tried before a family gives up on a seed (none needs more than a few).
 MAX_ATTEMPTS = 200
 
-PLANNERS = ("paper",)  # the onboard C planner; another mode comes later
+#: The onboard C planner's modes (ocu.firmware.PlannerMode): the paper's
+#: reactive planner, which inflates boxes in pixels (margin_px), and the guard,
+#: which inflates them in metres and ignores margin_px.
+PLANNERS = ("paper", "guard")
 OUTCOMES = ("success", "collision", "crash", "timeout")
 
 
@@ -410,16 +422,71 @@ class BenchConfig:
     """What every flight of a bench run shares."""
 
     detector: str = "oracle"  # 'oracle', 'model' (the shipped ONNX model) or an ONNX file
-    oracle: OracleErrors = PERFECT  # the oracle's errors (with detector 'oracle')
+    oracle: OracleErrors = PERFECT  # the oracle's errors (with detector 'oracle' only)
     fmt: FrameFormat = FrameFormat.RAW
     k_vel: float = 1.5
-    margin_px: float | None = None  # None: the planner's default (the paper's)
-    planner: str = "paper"
+    # px, the paper planner's box inflation; None: the C's default (the paper's).
+    # The guard inflates in metres, so it takes none.
+    margin_px: float | None = None
+    planner: str = "paper"  # one of PLANNERS
+    # s, (shortest, longest): one deck outage per flight, its length drawn
+    # uniformly in the range per flight (stall_length); None: no outage.
+    deck_stall_s: tuple[float, float] | None = None
     max_time_s: float = 60.0
 
     def __post_init__(self) -> None:
         if self.planner not in PLANNERS:
             raise ValueError(f"unknown planner {self.planner!r} (known: {', '.join(PLANNERS)})")
+        if self.margin_px is not None and self.planner != "paper":
+            raise ValueError(f"margin_px is the paper planner's; the {self.planner} takes none")
+        if self.detector != "oracle" and self.oracle != PERFECT:
+            raise ValueError(
+                "box jitter, misses and false alarms imitate a detector on the oracle's "
+                f"truth: not with detector {self.detector!r}"
+            )
+        if self.deck_stall_s is not None:
+            lo, hi = self.deck_stall_s
+            if not (math.isfinite(lo) and math.isfinite(hi) and 0 < lo <= hi):
+                raise ValueError(
+                    f"deck stall {lo:g}-{hi:g} s: need 0 < shortest <= longest, finite"
+                )
+
+    def condition(self) -> str:
+        """What the flights see, in words (the planner aside): the detector, the link
+        timing and the faults, e.g. 'oracle RAW, jitter 3 px, deck stall 0.5-2 s'."""
+        parts = [f"{self.detector} {self.fmt.name}"]
+        e = self.oracle
+        if e.box_noise_px:
+            parts.append(f"jitter {e.box_noise_px:g} px")
+        if e.miss_rate:
+            parts.append(f"misses {100 * e.miss_rate:g} %")
+        if e.false_positive_rate:
+            parts.append(f"false alarms {100 * e.false_positive_rate:g} %")
+        if self.deck_stall_s:
+            parts.append(f"deck stall {self.deck_stall_s[0]:g}-{self.deck_stall_s[1]:g} s")
+        return ", ".join(parts)
+
+    def header(self) -> dict[str, Any]:
+        """The config as results.json's header has it (JSON types, the margin resolved)."""
+        margin: float | None = None
+        if self.planner == "paper":
+            margin = self.margin_px if self.margin_px is not None else _paper_margin_px()
+        return {
+            "planner": self.planner,
+            "detector": self.detector,
+            "format": self.fmt.name.lower(),
+            "k_vel": self.k_vel,
+            "margin_px": margin,
+            "oracle": asdict(self.oracle),
+            "deck_stall_s": list(self.deck_stall_s) if self.deck_stall_s else None,
+            "max_time_s": self.max_time_s,
+        }
+
+
+def _paper_margin_px() -> float:
+    from ocu.firmware import PlannerConfig
+
+    return PlannerConfig.default().margin_px
 
 
 @dataclass(frozen=True)
@@ -447,6 +514,10 @@ class FlightRecord:
     path_m: float  # true horizontal path length
     closest_m: float | None  # closest approach, drone disc to an obstacle (None: none)
     final_error_m: float  # true distance to the last waypoint at the end
+    deck_stall_s: float  # s, the deck outage drawn for this flight (0: none)
+    # Whether it happened: it starts at the first tick the planner reports
+    # risk > 0, which a flight that never sees an obstacle close never has.
+    deck_outage: bool
     truth_path: list[tuple[float, float]]  # every 10th tick's true (x, y), m
 
 
@@ -460,17 +531,36 @@ def scenario_jobs(scenarios: Sequence[Scenario], runs: int, seed0: int = 0) -> l
     return [Job(sc, "scenario", s) for sc in scenarios for s in range(seed0, seed0 + runs)]
 
 
+def planner_overrides(cfg: BenchConfig) -> tuple[tuple[str, float], ...]:
+    """RunConfig.planner for cfg: the C planner's mode, and the paper's margin."""
+    from ocu.firmware import planner_mode
+
+    out: tuple[tuple[str, float], ...] = (("mode", int(planner_mode(cfg.planner))),)
+    if cfg.planner == "paper" and cfg.margin_px is not None:
+        out += (("margin_px", cfg.margin_px),)
+    return out
+
+
+def stall_length(job: Job, cfg: BenchConfig) -> float:
+    """s, the deck outage of job's flight under cfg: uniform in cfg.deck_stall_s,
+    drawn from the scenario's name and the seed (0 without a stall)."""
+    if cfg.deck_stall_s is None:
+        return 0.0
+    rng = random.Random(f"nanonav-bench:deck-stall:{job.scenario.name}:{job.seed}")
+    return round(rng.uniform(*cfg.deck_stall_s), 3)
+
+
 def run_config(job: Job, cfg: BenchConfig) -> RunConfig:
     """The lockstep config of one flight (what a direct run_lockstep would fly)."""
-    planner = () if cfg.margin_px is None else (("margin_px", cfg.margin_px),)
     return RunConfig(
         scenario=job.scenario,
         k_vel=cfg.k_vel,
-        planner=planner,
+        planner=planner_overrides(cfg),
         fmt=cfg.fmt,
         seed=job.seed,
         oracle=cfg.oracle,
         max_time_s=cfg.max_time_s,
+        outage_s=stall_length(job, cfg),
     )
 
 
@@ -496,7 +586,8 @@ def classify(out: Any) -> str:
 
 
 def fly(job: Job, cfg: BenchConfig, detector: Detector | None) -> FlightRecord:
-    out = run_lockstep(run_config(job, cfg), detector)
+    rc = run_config(job, cfg)
+    out = run_lockstep(rc, detector)
     return FlightRecord(
         scenario=job.scenario.name,
         family=job.family,
@@ -509,6 +600,8 @@ def fly(job: Job, cfg: BenchConfig, detector: Detector | None) -> FlightRecord:
         path_m=out.path_m,
         closest_m=out.min_clearance_m if math.isfinite(out.min_clearance_m) else None,
         final_error_m=out.final_error_m,
+        deck_stall_s=rc.outage_s,
+        deck_outage=any(name == "DECK_OUTAGE" for _, name in out.events),
         truth_path=[(round(x, 3), round(y, 3)) for x, y in out.truth_path[::10]],
     )
 
@@ -560,16 +653,20 @@ def run_bench(
 # -- results ---------------------------------------------------------------------------
 
 
+def _group_key(r: FlightRecord) -> str:
+    return r.family if r.family != "scenario" else r.scenario
+
+
 def _groups(records: Sequence[FlightRecord]) -> list[tuple[str, list[FlightRecord]]]:
-    keys: list[str] = []
+    """Records by family (or named scenario), in the order they first appear."""
+    out: dict[str, list[FlightRecord]] = {}
     for r in records:
-        key = r.family if r.family != "scenario" else r.scenario
-        if key not in keys:
-            keys.append(key)
-    return [
-        (k, [r for r in records if (r.family if r.family != "scenario" else r.scenario) == k])
-        for k in keys
-    ]
+        out.setdefault(_group_key(r), []).append(r)
+    return list(out.items())
+
+
+def _planners(records: Sequence[FlightRecord]) -> list[str]:
+    return list(dict.fromkeys(r.planner for r in records))
 
 
 def _mean(values: Sequence[float | None]) -> str:
@@ -577,41 +674,159 @@ def _mean(values: Sequence[float | None]) -> str:
     return f"{statistics.mean(vs):.2f}" if vs else "-"
 
 
-def format_table(records: Sequence[FlightRecord], title: str = "") -> str:
-    """A Markdown table per family (or named scenario): outcomes, then means of
-    time and path over the successes, and of closest approach and final error over all."""
-    lines = [title, ""] if title else []
-    lines += [
-        "| family | runs | success | collision | crash | timeout | time s | path m "
-        "| closest m | final error m |",
-        "|---|---|---|---|---|---|---|---|---|---|",
+_COLUMNS = (
+    "| runs | success | collision | crash | timeout | time s | path m | closest m | final error m |"
+)
+
+
+def _row(leading: Sequence[str], rs: Sequence[FlightRecord]) -> str:
+    """One table row: the leading cells, outcomes, then means of time and path over
+    the successes, and of closest approach and final error over all."""
+    ok = [r for r in rs if r.outcome == "success"]
+    counts = [sum(r.outcome == o for r in rs) for o in OUTCOMES]
+    return (
+        "| "
+        + "".join(f"{c} | " for c in leading)
+        + f"{len(rs)} | {counts[0]} ({100 * counts[0] / len(rs):.0f} %) | "
+        + " | ".join(str(c) for c in counts[1:])
+        + f" | {_mean([r.time_s for r in ok])} | {_mean([r.path_m for r in ok])} "
+        f"| {_mean([r.closest_m for r in rs])} | {_mean([r.final_error_m for r in rs])} |"
+    )
+
+
+def _header(leading: Sequence[str]) -> list[str]:
+    cells = "".join(f"| {c} " for c in leading)
+    return [cells + _COLUMNS, "|---" * (len(leading) + 9) + "|"]
+
+
+def format_summary(
+    rows: Sequence[tuple[str, Sequence[FlightRecord]]], label: str = "configuration"
+) -> str:
+    """A Markdown table of one row per (name, records), e.g. per configuration of a
+    matrix of bench runs; the columns as in format_table."""
+    return "\n".join(_header([label]) + [_row([name], rs) for name, rs in rows if rs])
+
+
+@dataclass(frozen=True)
+class TimeComparison:
+    """Completion times of two planners over the flights both complete."""
+
+    pairs: int  # flights of the same family, scenario, seed, detector, format both completed
+    baseline_s: float | None  # mean over the pairs (None: no pair)
+    planner_s: float | None
+
+    @property
+    def ratio(self) -> float | None:
+        """planner_s / baseline_s: below 1, the planner completes faster."""
+        if self.baseline_s is None or self.planner_s is None:
+            return None
+        return self.planner_s / self.baseline_s
+
+
+def _flight_key(r: FlightRecord) -> tuple[str, str, int, str, str]:
+    return (r.family, r.scenario, r.seed, r.detector, r.format)
+
+
+def compare_times(
+    records: Sequence[FlightRecord], planner: str = "guard", baseline: str = "paper"
+) -> TimeComparison:
+    """Mean completion time of `planner` and of `baseline` over the flights both
+    succeed, paired by family, scenario, seed, detector and format; a flight that
+    only one completes says nothing about speed, so it is left out. ValueError
+    when a planner has two records of one flight (records of different fault
+    settings mixed: compare them one setting at a time)."""
+    times: dict[str, dict[tuple[str, str, int, str, str], float | None]] = {
+        planner: {},
+        baseline: {},
+    }
+    for r in records:
+        if r.planner not in times:
+            continue
+        key = _flight_key(r)
+        if key in times[r.planner]:
+            raise ValueError(f"two {r.planner} records of {r.scenario} seed {r.seed}")
+        times[r.planner][key] = r.time_s if r.outcome == "success" else None
+    both = [
+        (b, p)
+        for key, p in times[planner].items()
+        if p is not None and (b := times[baseline].get(key)) is not None
     ]
-    groups = _groups(records)
-    if len(groups) > 1:
-        groups.append(("all", list(records)))
-    for name, rs in groups:
-        ok = [r for r in rs if r.outcome == "success"]
-        counts = [sum(r.outcome == o for r in rs) for o in OUTCOMES]
+    if not both:
+        return TimeComparison(0, None, None)
+    return TimeComparison(
+        len(both), statistics.mean(b for b, _ in both), statistics.mean(p for _, p in both)
+    )
+
+
+def _fmt(v: float | None, spec: str = ".2f") -> str:
+    return "-" if v is None else format(v, spec)
+
+
+def format_comparison(
+    rows: Sequence[tuple[str, Sequence[FlightRecord]]],
+    planner: str = "guard",
+    baseline: str = "paper",
+    label: str = "family",
+) -> str:
+    """A Markdown table of compare_times's pairs, means and ratio, a row per (name,
+    records): per family in format_table, per condition in a matrix of runs."""
+    lines = [
+        f"Completion time on the flights both complete, {planner} / {baseline} "
+        "(same family, seed, detector and format):",
+        "",
+        f"| {label} | pairs | {baseline} s | {planner} s | {planner} / {baseline} |",
+        "|---|---|---|---|---|",
+    ]
+    for name, rs in rows:
+        c = compare_times(rs, planner, baseline)
         lines.append(
-            f"| {name} | {len(rs)} | {counts[0]} ({100 * counts[0] / len(rs):.0f} %) | "
-            + " | ".join(str(c) for c in counts[1:])
-            + f" | {_mean([r.time_s for r in ok])} | {_mean([r.path_m for r in ok])} "
-            f"| {_mean([r.closest_m for r in rs])} | {_mean([r.final_error_m for r in rs])} |"
+            f"| {name} | {c.pairs} | {_fmt(c.baseline_s)} | {_fmt(c.planner_s)} "
+            f"| {_fmt(c.ratio, '.3f')} |"
         )
     return "\n".join(lines)
 
 
-def save(records: Sequence[FlightRecord], folder: Path) -> Path:
+def format_table(records: Sequence[FlightRecord], title: str = "") -> str:
+    """A Markdown table per planner and family (or named scenario): outcomes, then
+    means of time and path over the successes, and of closest approach and final
+    error over all; with records of both the paper planner and the guard, their
+    completion times compared (format_comparison)."""
+    lines = [title, ""] if title else []
+    lines += _header(["planner", "family"])
+    for planner in _planners(records):
+        groups = _groups([r for r in records if r.planner == planner])
+        if len(groups) > 1:
+            groups.append(("all", [r for _, rs in groups for r in rs]))
+        lines += [_row([planner, name], rs) for name, rs in groups]
+    if {"paper", "guard"} <= set(_planners(records)):
+        groups = _groups(records)
+        if len(groups) > 1:
+            groups.append(("all", list(records)))
+        lines += ["", format_comparison(groups)]
+    return "\n".join(lines)
+
+
+def save(
+    records: Sequence[FlightRecord], folder: Path, header: dict[str, Any] | None = None
+) -> Path:
+    """folder/results.json: {"header": what the run shared (its configs, seeds,
+    families), "records": one per flight}."""
     import json
 
     folder.mkdir(parents=True, exist_ok=True)
     path = folder / "results.json"
-    path.write_text(json.dumps([asdict(r) for r in records], indent=1))
+    doc = {"header": header or {}, "records": [asdict(r) for r in records]}
+    path.write_text(json.dumps(doc, indent=1))
     return path
 
 
 _COLOURS = {"success": "tab:green", "collision": "tab:red", "crash": "tab:purple"}
 _MAX_PANELS = 12
+#: Line styles of the planners' paths and colours of their bars, in the order
+#: the records name the planners.
+_LINES = ("-", "--", ":")
+_LINE_NAMES = ("solid", "dashed", "dotted")
+_BARS = ("tab:green", "tab:olive", "tab:cyan")
 
 
 def plot(records: Sequence[FlightRecord], jobs: Sequence[Job], folder: Path) -> list[Path]:
@@ -627,6 +842,8 @@ def plot(records: Sequence[FlightRecord], jobs: Sequence[Job], folder: Path) -> 
 
     folder.mkdir(parents=True, exist_ok=True)
     scenarios = {j.scenario.name: j.scenario for j in jobs}
+    planners = _planners(records)
+    styles = ", ".join(f"{p} {n}" for p, n in zip(planners, _LINE_NAMES, strict=False))
     out = []
     for name, rs in _groups(records):
         names = list(dict.fromkeys(r.scenario for r in rs))[:_MAX_PANELS]
@@ -659,6 +876,7 @@ def plot(records: Sequence[FlightRecord], jobs: Sequence[Job], folder: Path) -> 
                     ax.plot(
                         *zip(*r.truth_path, strict=True),
                         lw=1.0,
+                        ls=_LINES[planners.index(r.planner) % len(_LINES)],
                         color=_COLOURS.get(r.outcome, "tab:orange"),
                     )
             ax.plot([sc.start[0]], [sc.start[1]], "ko", ms=4)
@@ -667,7 +885,8 @@ def plot(records: Sequence[FlightRecord], jobs: Sequence[Job], folder: Path) -> 
             ax.set_title(sc_name, fontsize=8)
             ax.tick_params(labelsize=6)
         fig.suptitle(
-            f"{name}: true paths (green success, red collision, purple crash, orange timeout)",
+            f"{name}: true paths (green success, red collision, purple crash, orange timeout; "
+            f"{styles})",
             fontsize=9,
         )
         fig.tight_layout()
@@ -676,9 +895,18 @@ def plot(records: Sequence[FlightRecord], jobs: Sequence[Job], folder: Path) -> 
         plt.close(fig)
         out.append(path)
     groups = _groups(records)
-    fig, ax = plt.subplots(figsize=(1.2 * len(groups) + 2, 3.5))
-    rates = [100 * sum(r.outcome == "success" for r in rs) / len(rs) for _, rs in groups]
-    ax.bar([n for n, _ in groups], rates, color="tab:green")
+    fig, ax = plt.subplots(figsize=(1.2 * len(groups) * len(planners) + 2, 3.5))
+    width = 0.8 / len(planners)
+    for k, planner in enumerate(planners):
+        rates = [
+            100 * sum(r.outcome == "success" for r in mine) / len(mine) if mine else 0.0
+            for mine in ([r for r in rs if r.planner == planner] for _, rs in groups)
+        ]
+        xs = [i + (k - (len(planners) - 1) / 2) * width for i in range(len(groups))]
+        ax.bar(xs, rates, width, label=planner, color=_BARS[k % len(_BARS)])
+    ax.set_xticks(range(len(groups)), [n for n, _ in groups])
+    if len(planners) > 1:
+        ax.legend(fontsize=7)
     ax.set_ylim(0, 100)
     ax.set_ylabel("success (%)")
     ax.set_title(f"success per family ({len(records)} flights)")
