@@ -163,7 +163,9 @@ void planner_observe_none(planner_t *p) {
 int planner_observe_box(planner_t *p, float xm, float ym, float xM, float yM,
                         float img_width) {
   const float v[] = {xm, ym, xM, yM, img_width};
-  if (!finite_all(v, 5) || xM < xm || yM < ym || img_width <= 0.0f) {
+  /* An image under a pixel wide is no image: half of a denormal width
+   * underflows to 0 and would make the width of interest 0 / 0. */
+  if (!finite_all(v, 5) || xM < xm || yM < ym || !(img_width >= 1.0f)) {
     return PLANNER_ERR_INVALID;
   }
   const float w = img_width;
@@ -490,14 +492,14 @@ int planner_observe(planner_t *p, int cls, float xm, float ym, float xM,
     }
     /* Without an image size the view is unknown: nothing is forgotten. */
     planner_pose_t cam;
-    if (isfinite(img_w) && img_w > 0.0f && pose_at(&p->guard, capture_ms, &cam)) {
+    if (isfinite(img_w) && img_w >= 1.0f && pose_at(&p->guard, capture_ms, &cam)) {
       guard_observe_none(p, img_w, &cam);
     }
     return PLANNER_OK;
   }
   const float v[] = {xm, ym, xM, yM, img_w, img_h};
   if (cls < 0 || cls >= PLANNER_CLASSES || !finite_all(v, 6) || xM < xm ||
-      yM < ym || img_w <= 0.0f || img_h <= 0.0f) {
+      yM < ym || !(img_w >= 1.0f) || !(img_h >= 1.0f)) {
     return PLANNER_ERR_INVALID;
   }
   if (p->cfg.mode == PLANNER_MODE_PAPER) {

@@ -209,7 +209,7 @@ void planner_observe_none(planner_t *p);
 
 /* A processed frame whose best detection is this box (any class).
  * Returns PLANNER_ERR_INVALID, changing nothing, for a non-finite value,
- * xM < xm, yM < ym or img_width <= 0. */
+ * xM < xm, yM < ym or img_width < 1 px. */
 int planner_observe_box(planner_t *p, float xm, float ym, float xM, float yM,
                         float img_width);
 
@@ -226,7 +226,7 @@ int planner_step(planner_t *p, float x, float y, float yaw_deg,
  * capture_ms the frame's capture time on the drone's clock. The paper mode
  * calls planner_observe_none or planner_observe_box. Returns
  * PLANNER_ERR_INVALID, changing nothing, for an unknown class, a non-finite
- * value, an inverted box or an image size <= 0. */
+ * value, an inverted box or an image under 1 px. */
 int planner_observe(planner_t *p, int cls, float xm, float ym, float xM,
                     float yM, float img_w, float img_h, uint32_t capture_ms);
 

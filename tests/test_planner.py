@@ -224,3 +224,13 @@ def test_any_box_either_applies_or_leaves_state_unchanged(args):
     else:
         assert all(math.isfinite(a) for a in args)
         assert math.isfinite(planner.v_rep) and 0.0 <= planner.safety <= 1.0
+
+
+@pytest.mark.parametrize("width", [1.401298464324817e-45, 1e-30, 0.5])
+def test_an_image_under_a_pixel_wide_is_refused(width):
+    # Half of a denormal width underflows to 0: the width of interest would be 0 / 0.
+    planner = Planner()
+    planner.observe_box(0, 0, 200, 100, 324)
+    before = _raw_state(planner)
+    assert lib.planner_observe_box(planner._p, 0.0, 0.0, 0.0, 0.0, width) == lib.PLANNER_ERR_INVALID
+    assert _raw_state(planner) == before
