@@ -224,6 +224,7 @@ def test_bench_flies_both_planners_and_records_the_faults(tmp_path, capsys):
     paper, guard = doc["records"]
     assert (paper["planner"], guard["planner"]) == ("paper", "guard")
     assert paper["deck_stall_s"] == guard["deck_stall_s"]
+    assert paper["deck_outage"] and guard["deck_outage"]  # both report a risk to stall at
     job = bench.family_jobs(["gap"], 1)[0]
     cfg = bench.BenchConfig(
         planner="guard",
