@@ -403,10 +403,10 @@ static void guard_observe_none(planner_t *p, float img_w, const planner_pose_t *
   }
 }
 
-static void guard_observe_box(planner_t *p, int cls, float xm, float ym, float xM,
-                              float yM, float img_w, float img_h,
-                              uint32_t capture_ms, const planner_pose_t *cam) {
-  const planner_config_t *cfg = &p->cfg;
+/* Where a box puts an obstacle of class cls: the centre, world frame. */
+static void place(const planner_config_t *cfg, int cls, float xm, float ym,
+                  float xM, float yM, float img_w, float img_h,
+                  const planner_pose_t *cam, float *ox, float *oy, float *range_out) {
   const float f = cfg->focal_px;
   const float c = 0.5f * img_w;
   const float width = cfg->class_width[cls];
@@ -439,20 +439,18 @@ static void guard_observe_box(planner_t *p, int cls, float xm, float ym, float x
   }
   const float centre = range + 0.5f * cfg->class_depth[cls];
   const float heading = (cam->yaw_deg + bearing) / RAD_TO_DEG;
-  const float ox = cam->x + centre * cosf(heading);
-  const float oy = cam->y + centre * sinf(heading);
+  *ox = cam->x + centre * cosf(heading);
+  *oy = cam->y + centre * sinf(heading);
+  *range_out = range;
+}
 
-  planner_guard_t *g = &p->guard;
-  const float gate = 0.3f + 0.15f * range;
-  int match = -1, free_slot = -1, oldest = 0;
+/* The remembered disc nearest (ox, oy) within the association gate, or -1. */
+static int associate(const planner_guard_t *g, float ox, float oy, float gate) {
+  int match = -1;
   float best = gate;
-  uint32_t oldest_age = 0;
   for (int i = 0; i < PLANNER_MEMORY_SLOTS; i++) {
-    planner_disc_t *d = &g->discs[i];
+    const planner_disc_t *d = &g->discs[i];
     if (!d->active) {
-      if (free_slot < 0) {
-        free_slot = i;
-      }
       continue;
     }
     const float dist = sqrtf((d->x - ox) * (d->x - ox) + (d->y - oy) * (d->y - oy));
@@ -460,11 +458,25 @@ static void guard_observe_box(planner_t *p, int cls, float xm, float ym, float x
       best = dist;
       match = i;
     }
-    const uint32_t age = ms_since(capture_ms, d->seen_ms);
-    if (age >= oldest_age) {
-      oldest_age = age;
-      oldest = i;
-    }
+  }
+  return match;
+}
+
+static void guard_observe_box(planner_t *p, int cls, float xm, float ym, float xM,
+                              float yM, float img_w, float img_h,
+                              uint32_t capture_ms, const planner_pose_t *cam) {
+  const planner_config_t *cfg = &p->cfg;
+  planner_guard_t *g = &p->guard;
+  float ox, oy, range;
+  place(cfg, cls, xm, ym, xM, yM, img_w, img_h, cam, &ox, &oy, &range);
+  int match = associate(g, ox, oy, 0.3f + 0.15f * range);
+  int keep = cls;
+  if (match >= 0 && cfg->class_width[g->discs[match].cls] > cfg->class_width[cls]) {
+    /* A detector calls a wide obstacle seen up close (cut by the image edge)
+     * a narrower class; the disc keeps the widest class it was seen as, and
+     * the box is placed as that class. */
+    keep = g->discs[match].cls;
+    place(cfg, keep, xm, ym, xM, yM, img_w, img_h, cam, &ox, &oy, &range);
   }
   planner_disc_t *d;
   if (match >= 0) {
@@ -472,15 +484,33 @@ static void guard_observe_box(planner_t *p, int cls, float xm, float ym, float x
     d->x += 0.5f * (ox - d->x);
     d->y += 0.5f * (oy - d->y);
   } else {
-    d = &g->discs[free_slot >= 0 ? free_slot : oldest];
+    /* A free slot, else the one seen least recently. */
+    int slot = -1;
+    uint32_t oldest_age = 0;
+    for (int i = 0; i < PLANNER_MEMORY_SLOTS && slot < 0; i++) {
+      if (!g->discs[i].active) {
+        slot = i;
+      }
+    }
+    for (int i = 0; i < PLANNER_MEMORY_SLOTS && slot < 0; i++) {
+      const uint32_t age = ms_since(capture_ms, g->discs[i].seen_ms);
+      if (age >= oldest_age) {
+        oldest_age = age;
+        match = i;
+      }
+    }
+    if (slot < 0) {
+      slot = match;
+    }
+    d = &g->discs[slot];
     d->x = ox;
     d->y = oy;
   }
-  d->radius = disc_radius(cfg, cls);
+  d->radius = disc_radius(cfg, keep);
   d->seen_ms = capture_ms;
   d->active = 1;
   d->misses = 0;
-  d->cls = (uint8_t)cls;
+  d->cls = (uint8_t)keep;
 }
 
 int planner_observe(planner_t *p, int cls, float xm, float ym, float xM,
@@ -571,6 +601,7 @@ static int guard_tick(planner_t *p, uint32_t now_ms, float x, float y,
   guard_view_t v[PLANNER_MEMORY_SLOTS];
   int n = 0;
   float nearest = INFINITY; /* surface distance of the nearest disc in reach */
+  int nearest_i = 0;
   for (int i = 0; i < PLANNER_MEMORY_SLOTS; i++) {
     const planner_disc_t *d = &g->discs[i];
     if (!d->active) {
@@ -605,7 +636,10 @@ static int guard_tick(planner_t *p, uint32_t now_ms, float x, float y,
                                  0.0f, 1.0f);
       w->half = 90.0f + 45.0f * depth;
     }
-    nearest = fminf(nearest, dd - d->radius);
+    if (dd - d->radius < nearest) {
+      nearest = dd - d->radius;
+      nearest_i = n - 1;
+    }
   }
 
   float heading = goal;
@@ -626,6 +660,11 @@ static int guard_tick(planner_t *p, uint32_t now_ms, float x, float y,
       g->side = 1;
     }
     heading = g->side > 0 ? h_left : h_right;
+    if (left >= 360.0f && right >= 360.0f) {
+      /* Hemmed in all round (discs that overlap, or a false alarm beside a
+       * real obstacle): back away from the nearest disc. */
+      heading = wrap_deg(v[nearest_i].bearing + 180.0f);
+    }
   } else if (g->side != 0) {
     if (!g->have_free) {
       g->have_free = 1;

@@ -23,17 +23,22 @@ T = TypeVar("T")
 
 #: Where the shipped detector lives (issue: the learned model is the default).
 DEFAULT_MODEL = Path(__file__).resolve().parent / "models" / "detector.onnx"
-#: The planner's box inflation in `nanonav demo`, px. The paper's 20 px leaves
-#: the flight at the mercy of a pixel of box jitter around the image centre.
-#: Since the contract's revision 2 (risk from the inflated width) a wide margin
-#: also raises the risk of every box in view: at 60 px the slalom no longer
-#: settles; at 40 px the learned detector flies it in 4 of 5 seeds RAW (seed 3
-#: ends in the wall) and 5 of 5 JPEG, in lockstep (docs/experiments.md).
+#: The onboard planner mode `nanonav demo`, `sim` and `experiment` fly by
+#: default: the guard (planner.h), which flies the paper's head-on obstacle
+#: without a hand-picked margin (docs/experiments.md).
+DEFAULT_PLANNER = "guard"
+#: The paper planner's box inflation in `nanonav demo --planner paper`, px. The
+#: paper's 20 px leaves the flight at the mercy of a pixel of box jitter around
+#: the image centre. Since the contract's revision 2 (risk from the inflated
+#: width) a wide margin also raises the risk of every box in view: at 60 px the
+#: slalom no longer settles; at 40 px the learned detector flies it in 4 of 5
+#: seeds RAW (seed 3 ends in the wall) and 5 of 5 JPEG, in lockstep
+#: (docs/experiments.md).
 DEMO_MARGIN_PX = 40.0
-#: The demo's flight: A -> (3, 0) -> (6, 0) past a short box and a column set
-#: 0.15 m off the line. The paper's head-on flight (`--scenario paper`) is a coin
-#: toss for its planner with any detector that jitters (docs/experiments.md).
-DEMO_SCENARIO = "slalom"
+#: The demo's flight: the paper's A -> B with the large obstacle head-on. The
+#: slalom (`--scenario slalom`: A -> (3, 0) -> (6, 0) past a short box and a
+#: column set 0.15 m off the line) stays available.
+DEMO_SCENARIO = "paper"
 
 
 # -- stopping on a signal ----------------------------------------------------------------
@@ -237,6 +242,53 @@ def _add_firmware_options(p: argparse.ArgumentParser) -> None:
     )
 
 
+def _planner_overrides(args: argparse.Namespace, paper_margin_px: float) -> dict[str, float]:
+    """PlannerConfig overrides of --planner, --k-vel and --margin-px; ValueError
+    for a margin with the guard (it inflates in metres, not pixels)."""
+    from ocu.firmware import PlannerMode, planner_mode
+
+    mode = planner_mode(args.planner)
+    if mode != PlannerMode.PAPER and args.margin_px is not None:
+        raise ValueError("--margin-px is the paper planner's (the guard inflates in metres)")
+    overrides: dict[str, float] = {"mode": int(mode), "k_vel": getattr(args, "k_vel", 1.5)}
+    if mode == PlannerMode.PAPER:
+        overrides["margin_px"] = paper_margin_px if args.margin_px is None else args.margin_px
+    return overrides
+
+
+def _describe_planner(overrides: dict[str, float]) -> str:
+    from ocu.firmware import PlannerMode
+
+    if overrides["mode"] == PlannerMode.PAPER:
+        return f"paper planner, k_vel {overrides['k_vel']:g}, margin {overrides['margin_px']:g} px"
+    return "guard planner"
+
+
+def _add_planner_options(parser: argparse.ArgumentParser, paper_margin_px: float) -> None:
+    from ocu.firmware import PlannerConfig
+
+    paper = PlannerConfig.default().margin_px
+    parser.add_argument(
+        "--planner",
+        choices=["guard", "paper"],
+        default=DEFAULT_PLANNER,
+        help=f"the onboard planner mode ({DEFAULT_PLANNER}): 'guard' places each obstacle in "
+        "the world and steers round it with a clearance in metres; 'paper' is the paper's "
+        "Algorithm 2",
+    )
+    parser.add_argument(
+        "--k-vel", type=float, default=1.5, help="the paper planner's repulsion strength (1.5)"
+    )
+    parser.add_argument(
+        "--margin-px",
+        type=_margin,
+        default=None,
+        help=f"the paper planner's box inflation on each side, px ({paper_margin_px:g}"
+        + ("" if paper_margin_px == paper else f"; the paper's {paper:g}")
+        + ")",
+    )
+
+
 def _cmd_demo(args: argparse.Namespace) -> int:
 
     from ocu.detector import DetectorError
@@ -247,6 +299,7 @@ def _cmd_demo(args: argparse.Namespace) -> int:
     _setup_logging(args.verbose, quiet=not args.verbose)
     try:
         scenario = load_scenario(args.scenario)
+        planner = _planner_overrides(args, DEMO_MARGIN_PX)
         detector = _detector(args.detector)
         firmware = _firmware(args, "demo")
     except (OSError, ValueError, DetectorError) as exc:
@@ -259,7 +312,7 @@ def _cmd_demo(args: argparse.Namespace) -> int:
         f"nanonav demo: simulator + OCU over real sockets, "
         f"{'the real firmware in the loop' if firmware else 'kinematic drone'}, "
         f"scenario {scenario.name}, "
-        f"{args.format.upper()} frames, k_vel {args.k_vel}, margin {args.margin_px:g} px, "
+        f"{args.format.upper()} frames, {_describe_planner(planner)}, "
         f"detector {'oracle' if detector is None else detector.name}"
     )
     try:
@@ -267,8 +320,9 @@ def _cmd_demo(args: argparse.Namespace) -> int:
             run_demo(
                 scenario,
                 detector,
+                planner=args.planner,
                 k_vel=args.k_vel,
-                margin_px=args.margin_px,
+                margin_px=planner.get("margin_px"),
                 fmt=_format(args.format),
                 seed=args.seed,
                 runs_root=args.runs,
@@ -286,6 +340,7 @@ def _cmd_demo(args: argparse.Namespace) -> int:
 def _cmd_sim(args: argparse.Namespace) -> int:
 
     from ocu.crtp_udp import Impairment
+    from ocu.firmware import PlannerConfig
     from ocu.sim.fil.build import BuildError
     from ocu.sim.runtime import SimConfig, SimRuntime
     from ocu.sim.world import load_scenario
@@ -302,7 +357,7 @@ def _cmd_sim(args: argparse.Namespace) -> int:
             radio_host=args.host,
             radio_port=args.radio_port,
             seed=args.seed,
-            planner={"k_vel": args.k_vel, "margin_px": args.margin_px},
+            planner=_planner_overrides(args, PlannerConfig.default().margin_px),
             uplink=Impairment(loss=args.loss, latency_s=args.latency_ms / 1000, seed=args.seed),
             downlink=Impairment(
                 loss=args.loss, latency_s=args.latency_ms / 1000, seed=args.seed + 1
@@ -362,6 +417,7 @@ def _cmd_experiment(args: argparse.Namespace) -> int:
     from tqdm import tqdm
 
     from ocu.detector import DetectorError
+    from ocu.firmware import PlannerConfig
     from ocu.sim import experiment as ex
     from ocu.sim.lockstep import RunConfig
     from ocu.sim.oracle import OracleErrors
@@ -372,15 +428,17 @@ def _cmd_experiment(args: argparse.Namespace) -> int:
         return 2
     try:
         detector = _detector(args.detector)
+        planner = _planner_overrides(args, PlannerConfig.default().margin_px)
     except (OSError, ValueError, DetectorError) as exc:
         print(f"nanonav experiment: {exc}")
         return 2
     errors = OracleErrors(box_noise_px=args.oracle_noise, miss_rate=args.oracle_miss)
+    planner.pop("k_vel")  # the experiment sweeps it
     base = RunConfig(
         scenario=paper_scenario(),
         fmt=_format(args.format),
         oracle=errors,
-        planner=(("margin_px", args.margin_px),),
+        planner=tuple(planner.items()),
     )
     total = args.runs * len(ex.K_VALUES) * len(ex.CLASSES)
     name = "oracle" if detector is None else detector.name
@@ -397,8 +455,13 @@ def _cmd_experiment(args: argparse.Namespace) -> int:
     table = ex.format_table(
         cells,
         f"Paper experiment, {args.runs} runs per cell, {args.format.upper()} timing, "
-        f"{name} detector, margin {args.margin_px:g} px "
-        "(ours, with the paper's figures in brackets)",
+        f"{name} detector, "
+        + (
+            f"paper planner, margin {planner['margin_px']:g} px "
+            if "margin_px" in planner
+            else "guard planner "
+        )
+        + "(ours, with the paper's figures in brackets)",
     )
     print(table)
     args.out.mkdir(parents=True, exist_ok=True)
@@ -655,8 +718,8 @@ def build_parser() -> argparse.ArgumentParser:
     demo.add_argument(
         "--scenario",
         default=DEMO_SCENARIO,
-        help=f"a scenario name or JSON file ({DEMO_SCENARIO}: two waypoints past two obstacles; "
-        "'paper': the paper's A to B with one obstacle head-on)",
+        help=f"a scenario name or JSON file ({DEMO_SCENARIO}: the paper's A to B with the large "
+        "obstacle head-on; 'slalom': two waypoints past two obstacles)",
     )
     demo.add_argument(
         "--detector",
@@ -664,15 +727,8 @@ def build_parser() -> argparse.ArgumentParser:
         help="'model' (the shipped ONNX model, default), 'oracle' (the renderer's truth: "
         "perfect perception, the ablation), or an ONNX file",
     )
-    demo.add_argument(
-        "--margin-px",
-        type=_margin,
-        default=DEMO_MARGIN_PX,
-        help=f"the planner's box inflation on each side, px ({DEMO_MARGIN_PX:g}; the paper's "
-        f"{paper_margin_px:g} lets box jitter flip a head-on swerve: docs/experiments.md)",
-    )
+    _add_planner_options(demo, DEMO_MARGIN_PX)
     demo.add_argument("--format", choices=["raw", "jpeg"], default="raw", help="deck stream")
-    demo.add_argument("--k-vel", type=float, default=1.5, help="repulsion strength (1.5)")
     demo.add_argument("--seed", type=int, default=0, help="random seed of the world (0)")
     demo.add_argument("--runs", type=Path, default=Path("runs"), help="run folders root (runs)")
     demo.add_argument("-v", "--verbose", action="store_true", help="log everything")
@@ -694,13 +750,7 @@ def build_parser() -> argparse.ArgumentParser:
     sim.add_argument("--host", default="127.0.0.1", help="address to serve on (127.0.0.1)")
     sim.add_argument("--deck-port", type=int, default=5000, help="AI-deck TCP port (5000)")
     sim.add_argument("--radio-port", type=int, default=19850, help="radio UDP port (19850)")
-    sim.add_argument("--k-vel", type=float, default=1.5, help="onboard planner k_vel (1.5)")
-    sim.add_argument(
-        "--margin-px",
-        type=_margin,
-        default=paper_margin_px,
-        help=f"onboard planner box inflation, px ({paper_margin_px:g}, the paper's)",
-    )
+    _add_planner_options(sim, paper_margin_px)
     sim.add_argument("--loss", type=float, default=0.0, help="radio packet loss, 0..1 (0)")
     sim.add_argument("--latency-ms", type=float, default=0.0, help="radio latency, ms (0)")
     sim.add_argument("--seed", type=int, default=0)
@@ -729,10 +779,18 @@ def build_parser() -> argparse.ArgumentParser:
         "perfect perception, the ablation), or an ONNX model file",
     )
     exp.add_argument(
+        "--planner",
+        choices=["guard", "paper"],
+        default="paper",
+        help="the onboard planner mode: 'paper' (default: the paper's experiment as it was) "
+        "or 'guard'",
+    )
+    exp.add_argument(
         "--margin-px",
         type=_margin,
-        default=paper_margin_px,
-        help=f"the planner's box inflation on each side, px ({paper_margin_px:g}, the paper's)",
+        default=None,
+        help=f"the paper planner's box inflation on each side, px ({paper_margin_px:g}, the "
+        "paper's)",
     )
     exp.add_argument("--oracle-noise", type=float, default=0.0, help="oracle box jitter, px")
     exp.add_argument("--oracle-miss", type=float, default=0.0, help="oracle miss rate, 0..1")

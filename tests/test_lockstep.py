@@ -66,8 +66,8 @@ def test_experiment_writes_results_and_plots(tmp_path):
 def test_lockstep_and_real_time_agree_on_a_fixed_scenario(tmp_path):
     """The same scenario flown over the real sockets in real time and in
     lockstep: the same outcome, and close figures."""
-    lock = run_lockstep(RunConfig(scenario=LARGE, k_vel=1.5, seed=0))
-    real = asyncio.run(run_demo(LARGE, k_vel=1.5, seed=0, runs_root=tmp_path))
+    lock = run_lockstep(RunConfig(scenario=LARGE, k_vel=1.5, seed=0, planner=(("mode", 1),)))
+    real = asyncio.run(run_demo(LARGE, planner="guard", seed=0, runs_root=tmp_path))
     o = real.outcome
     assert lock.success and real.ok
     assert o.reached_final and o.landed and not o.collided

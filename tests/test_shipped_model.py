@@ -9,9 +9,10 @@ import pytest
 
 pytest.importorskip("onnxruntime")
 
-from ocu.cli import DEFAULT_MODEL, DEMO_MARGIN_PX, DEMO_SCENARIO
+from ocu.cli import DEFAULT_MODEL, DEFAULT_PLANNER, DEMO_SCENARIO
 from ocu.cpx import FrameFormat
 from ocu.detector import OnnxDetector, best_detection
+from ocu.firmware import planner_mode
 from ocu.protocol import ObstacleClass
 from ocu.sim.camera import Camera, CameraConfig, CameraPose
 from ocu.sim.lockstep import RunConfig, run_lockstep
@@ -76,7 +77,7 @@ def test_it_stays_quiet_on_the_paper_room_without_an_obstacle_in_view(detector) 
 
 @pytest.mark.parametrize("fmt", [FrameFormat.RAW, FrameFormat.JPEG])
 def test_it_flies_the_demo_with_the_demo_s_settings(detector, fmt) -> None:
-    # `nanonav demo`'s defaults: this model, the demo's scenario and margin, in
+    # `nanonav demo`'s defaults: this model, the demo's scenario and planner, in
     # lockstep (the real-time demo flies the same C on the same frames).
     scenario = load_scenario(DEMO_SCENARIO)
     for seed in range(3):
@@ -85,7 +86,7 @@ def test_it_flies_the_demo_with_the_demo_s_settings(detector, fmt) -> None:
             k_vel=1.5,
             fmt=fmt,
             seed=seed,
-            planner=(("margin_px", DEMO_MARGIN_PX),),
+            planner=(("mode", int(planner_mode(DEFAULT_PLANNER))),),
         )
         out = run_lockstep(cfg, detector)
         assert out.success, (fmt.name, seed, out.collision_with, out.min_clearance_m)

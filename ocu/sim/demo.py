@@ -21,6 +21,7 @@ from typing import Any
 from ocu.cpx import Frame, FrameFormat
 from ocu.crtp_udp import Impairment
 from ocu.detector import Detector
+from ocu.firmware import PlannerMode, planner_mode
 from ocu.mission import MissionTimeouts
 from ocu.server import DroneSpec, FlightReport, fly
 from ocu.sim.oracle import OracleDetector, OracleErrors
@@ -59,6 +60,7 @@ async def run_demo(
     scenario: Scenario,
     detector: Detector | None = None,
     *,
+    planner: str = "guard",
     k_vel: float = 1.5,
     margin_px: float | None = None,
     fmt: FrameFormat = FrameFormat.RAW,
@@ -70,21 +72,26 @@ async def run_demo(
     radio_loss: float = 0.0,
 ) -> DemoResult:
     """Flies the scenario with the simulator and the OCU in this process.
-    ``margin_px``: the planner's box inflation (None: the paper's 20 px).
+    ``planner``: the onboard planner's mode, "guard" (default) or "paper";
+    ``k_vel`` and ``margin_px`` (the box inflation, None: the paper's 20 px)
+    are the paper mode's.
     ``firmware``: a ``cf2`` (ocu.sim.fil.build) to fly the real firmware in the
     loop instead of the kinematic drone; its console goes to the run folder.
     ``radio_loss``: the kinematic drone's radio loses this fraction of the
     packets each way (seeded)."""
-    planner = {"k_vel": k_vel}
+    mode = planner_mode(planner)
+    if margin_px is not None and mode != PlannerMode.PAPER:
+        raise ValueError("margin_px is the paper planner's (the guard inflates in metres)")
+    overrides: dict[str, float] = {"mode": int(mode), "k_vel": k_vel}
     if margin_px is not None:
-        planner["margin_px"] = margin_px
+        overrides["margin_px"] = margin_px
     config = SimConfig(
         scenario=scenario,
         fmt=fmt,
         deck_port=0,  # free ports: a demo never collides with a running `nanonav sim`
         radio_port=0,
         seed=seed,
-        planner=planner,
+        planner=overrides,
         uplink=Impairment(loss=radio_loss, seed=seed * 2 + 11),
         downlink=Impairment(loss=radio_loss, seed=seed * 2 + 12),
     )
