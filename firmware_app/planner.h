@@ -32,7 +32,10 @@
  *          pose history (planner_record_pose) - latency compensation.
  *  [guard] a memory of PLANNER_MEMORY_SLOTS discs: a detection within
  *          0.3 m + 0.15 x range of a disc's centre refines it (half-way), else
- *          takes a free slot or the one seen least recently. A disc is
+ *          takes a free slot or the one seen least recently. A disc keeps the
+ *          widest class it was seen as (a detector calls a wide obstacle seen
+ *          up close, cut by the image edge, a narrower class), and a box that
+ *          refines it is placed as that class. A disc is
  *          forgotten memory_ms after it was last seen, or after
  *          forget_frames frames with no obstacle at all while it stood well
  *          inside the view (a false alarm); a frame reports only its best box,
@@ -47,7 +50,8 @@
  *  [guard] side commitment: the side with the smaller sweep is chosen when
  *          the target's bearing first becomes blocked, and kept (ties go
  *          left) until the bearing has been free for release_ms, or until the
- *          kept side needs 90 deg more sweep than the other.
+ *          kept side needs 90 deg more sweep than the other. Blocked all round
+ *          (overlapping discs), the heading points away from the nearest disc.
  *  [guard] speed: min(v_max, distance to target) x max(0, cos(heading error)),
  *          and at most k_stop x the free run along the current heading to a
  *          disc's own radius. A disc filling the view puts the heading beyond
