@@ -95,7 +95,7 @@
 /* Guard mode: remembered obstacles, and poses kept for latency compensation
  * (one every PLANNER_HISTORY_PERIOD_MS: 16 x 40 ms covers 0.64 s, the RAW
  * stream's capture-to-command delay with room to spare). */
-#define PLANNER_MEMORY_SLOTS 4
+#define PLANNER_MEMORY_SLOTS 6
 #define PLANNER_HISTORY 16
 #define PLANNER_HISTORY_PERIOD_MS 40
 

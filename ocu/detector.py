@@ -36,6 +36,7 @@ Class ids follow the radio protocol: 0 cube, 1 short, 2 large, 3 column.
 
 from __future__ import annotations
 
+import functools
 import math
 import threading
 import time
@@ -130,6 +131,54 @@ def best_detection(dets: Sequence[BoxDetection], threshold: float = 0.5) -> BoxD
             max_score = det.score
             best = det
     return best
+
+
+@functools.cache
+def _planner_class_heights() -> tuple[float, ...]:
+    from ocu.firmware import PlannerConfig
+
+    return PlannerConfig.default().class_height
+
+
+def by_range(
+    dets: Sequence[BoxDetection],
+    threshold: float = 0.5,
+    class_heights: Sequence[float] | None = None,
+) -> list[BoxDetection]:
+    """The detections scoring strictly above ``threshold`` (and at most 1),
+    nearest first by the guard planner's own range estimate: focal length x
+    the class's height / box height, so by class_height / box height.
+    class_heights: m per class id; None: the planner's (PlannerConfig's
+    class_height). Equal ranges keep their order; NaN scores and boxes
+    without height are left out."""
+    if class_heights is None:
+        class_heights = _planner_class_heights()
+    keyed = []
+    for det in dets:
+        height = det.yM - det.ym
+        known = 0 <= det.class_id < len(class_heights)
+        if det.score > threshold and det.score <= 1 and height > 0 and known:
+            keyed.append((class_heights[det.class_id] / height, len(keyed), det))
+    return [det for _, _, det in sorted(keyed)]
+
+
+class InTurn:
+    """The guard planner's box choice: each frame the next of its detections
+    in range order, nearest first, so every obstacle in view reaches the
+    drone's memory within a few frames (a DETECTION carries one box, and the
+    highest score of Algorithm 1 can hide a near obstacle behind a far one).
+    Call it like best_detection; one per drone (it counts frames)."""
+
+    def __init__(self, class_heights: Sequence[float] | None = None) -> None:
+        self.class_heights = class_heights
+        self.frames = 0
+
+    def __call__(self, dets: Sequence[BoxDetection], threshold: float = 0.5) -> BoxDetection | None:
+        ranked = by_range(dets, threshold, self.class_heights)
+        if not ranked:
+            return None
+        self.frames += 1
+        return ranked[(self.frames - 1) % len(ranked)]
 
 
 def check_frame(gray: Any) -> np.ndarray:

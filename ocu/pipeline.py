@@ -13,14 +13,14 @@ import asyncio
 import concurrent.futures
 import logging
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from typing import Generic, TypeVar
 
 import numpy as np
 
 from ocu.cpx import CAPTURE_TO_ARRIVAL_S, Frame, FrameFormat
-from ocu.detector import BoxDetection, Detector, best_detection
+from ocu.detector import BoxDetection, Detector, InTurn, best_detection
 from ocu.protocol import AGE_UNKNOWN, Detection, ObstacleClass, ProtocolError
 from ocu.radio import LinkError, RadioLink
 from ocu.telemetry import EventKind, FrameRecord, RunLog, SentDetection
@@ -28,6 +28,17 @@ from ocu.telemetry import EventKind, FrameRecord, RunLog, SentDetection
 log = logging.getLogger(__name__)
 
 T = TypeVar("T")
+
+#: How the box a DETECTION carries is chosen from a frame's detections.
+Selection = Callable[[Sequence[BoxDetection], float], "BoxDetection | None"]
+
+
+def selection_for(planner: str) -> Selection:
+    """A new box choice for one drone, as its onboard planner mode wants it:
+    Algorithm 1's highest score for the paper's; for the guard, which
+    remembers obstacles, each one in view in turn, nearest first."""
+    return best_detection if planner == "paper" else InTurn()
+
 
 #: Algorithm 1's threshold: a detection counts above this score.
 SCORE_THRESHOLD = 0.5
@@ -112,6 +123,7 @@ class DronePipeline:
         runlog: RunLog | None = None,
         drone_id: int = 0,
         threshold: float = SCORE_THRESHOLD,
+        select: Selection = best_detection,
         capture_time: Callable[[Frame], float | None] | None = None,
         clock: Callable[[], float] = time.monotonic,
     ) -> None:
@@ -121,6 +133,7 @@ class DronePipeline:
         self.runlog = runlog
         self.drone_id = drone_id
         self.threshold = threshold
+        self.select = select
         self.capture_time = capture_time
         self.clock = clock
         self.stats = PipelineStats()
@@ -172,7 +185,7 @@ class DronePipeline:
             return
         record.infer_done = self.clock()
         self.stats.processed += 1
-        best = best_detection(detections, self.threshold)
+        best = self.select(detections, self.threshold)
         self._frame_seq += 1
         capture_ms = 0
         if record.capture is not None:

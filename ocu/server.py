@@ -25,7 +25,7 @@ from ocu.deck import DeckClient
 from ocu.detector import Detector
 from ocu.firmware import SmConfig
 from ocu.mission import Mission, MissionResult, MissionTimeouts
-from ocu.pipeline import DronePipeline, PipelineStats
+from ocu.pipeline import DronePipeline, PipelineStats, selection_for
 from ocu.radio import CflibLink, RadioLink
 from ocu.telemetry import EventKind, RunLog, RunSummary
 
@@ -62,6 +62,9 @@ class DroneSpec:
     # whole frame interval (~120 ms) of reaction time, while TCP already keeps
     # the bytes intact; damage found late is still counted (frames_suspect).
     confirm_frames: bool = False
+    # The onboard planner mode the drone flies ("guard" or "paper"): it picks
+    # which box of a frame the DETECTION carries (ocu.pipeline.selection_for).
+    planner: str = "guard"
 
 
 @dataclass
@@ -123,6 +126,7 @@ async def fly(
                 runlog=runlog,
                 drone_id=i,
                 capture_time=capture_time,
+                select=selection_for(spec.planner),
             )
             run.pipeline = pipeline.stats
             deck = DeckClient(

@@ -24,8 +24,10 @@ from ocu.detector import (
     Detector,
     DetectorError,
     FakeDetector,
+    InTurn,
     OnnxDetector,
     best_detection,
+    by_range,
     decode_boxes,
     nms,
 )
@@ -510,3 +512,24 @@ def test_both_detectors_satisfy_the_protocol(tmp_path: Path) -> None:
     assert isinstance(onnx_det, Detector)
     assert isinstance(FakeDetector(), Detector)
     assert onnx_det.name == "onnx:m.onnx"
+
+
+def _box(class_id: int, score: float, height: float) -> BoxDetection:
+    return BoxDetection(class_id, score, 10.0, 20.0, 60.0, 20.0 + height)
+
+
+def test_by_range_orders_nearest_first_by_class_height_and_drops_low_scores():
+    far_column = _box(3, 0.9, 60.0)  # 1.5 m / 60 px
+    near_cube = _box(0, 0.6, 40.0)  # 0.5 m / 40 px: nearer
+    weak = _box(0, 0.4, 200.0)  # under the threshold
+    flat = _box(1, 0.9, 0.0)  # no height: no range
+    ranked = by_range([far_column, weak, near_cube, flat], 0.5)
+    assert ranked == [near_cube, far_column]
+
+
+def test_in_turn_sends_every_obstacle_in_view_nearest_first():
+    a, b = _box(0, 0.9, 80.0), _box(0, 0.99, 40.0)  # a is nearer, b scores higher
+    choose = InTurn()
+    assert [choose([b, a], 0.5) for _ in range(4)] == [a, b, a, b]
+    assert choose([_box(0, 0.3, 40.0)], 0.5) is None
+    assert best_detection([b, a]) is b  # Algorithm 1 would only ever send b

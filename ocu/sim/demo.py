@@ -104,7 +104,9 @@ async def run_demo(
         runtime = SimRuntime(config, backend=backend)
         try:
             await runtime.start()
-            report, chosen = await _fly_demo(runtime, runlog, scenario, detector, seed, timeouts)
+            report, chosen = await _fly_demo(
+                runtime, runlog, scenario, detector, seed, timeouts, mode.name.lower()
+            )
         except BaseException:
             await runtime.stop()
             raise
@@ -123,6 +125,7 @@ async def _fly_demo(
     detector: Detector | None,
     seed: int,
     timeouts: MissionTimeouts | None,
+    planner_name: str,
 ) -> tuple[FlightReport, str]:
     """The OCU's flight against the running simulator; (report, detector name)."""
     chosen = detector or oracle_for(runtime, seed=seed)
@@ -136,7 +139,7 @@ async def _fly_demo(
     folder = runlog.folder
     flight = asyncio.ensure_future(
         fly(
-            [DroneSpec(host, port, runtime.radio_uri)],
+            [DroneSpec(host, port, runtime.radio_uri, planner=planner_name)],
             chosen,
             list(scenario.waypoints),
             runlog=runlog,

@@ -21,10 +21,10 @@ from collections.abc import Callable
 from dataclasses import dataclass, field, replace
 
 from ocu.cpx import FrameFormat
-from ocu.detector import Detector, best_detection
-from ocu.firmware import Event, PlannerConfig, State, StateMachine
+from ocu.detector import Detector
+from ocu.firmware import Event, PlannerConfig, PlannerMode, State, StateMachine
 from ocu.onboard import TICK_MS, OnboardApp
-from ocu.pipeline import frame_age_ms, to_message
+from ocu.pipeline import SCORE_THRESHOLD, frame_age_ms, selection_for, to_message
 from ocu.protocol import Command, CommandKind, waypoint_chunks
 from ocu.sim.camera import Camera, CameraConfig, CameraPose, Render
 from ocu.sim.drone import DroneParams, SimDrone
@@ -104,6 +104,7 @@ def run_lockstep(
     sc = cfg.scenario
     planner = PlannerConfig.default().replace(k_vel=cfg.k_vel, **dict(cfg.planner))
     sm = StateMachine(planner=planner)
+    select = selection_for("paper" if planner.mode == PlannerMode.PAPER else "guard")
     drone = SimDrone(cfg.drone, start=sc.start, seed=cfg.seed)
     app = OnboardApp(sm, drone)
     camera = Camera(cfg.camera, sc, seed=cfg.seed)
@@ -173,7 +174,7 @@ def run_lockstep(
             # (the nominal delay of this stream, not the one drawn).
             since = detector_free_s - next_frame.arrival_s
             age_ms = frame_age_ms(since, cfg.link_timing().delay_mean_s)
-            msg = to_message(best_detection(dets), frames, 0, w, h, age_ms)
+            msg = to_message(select(dets, SCORE_THRESHOLD), frames, 0, w, h, age_ms)
             deliver(detector_free_s + cfg.uplink_latency_s, msg.serialize())
             sent += 1
             next_frame = next(schedule)
