@@ -286,13 +286,15 @@ int planner_step(planner_t *p, float x, float y, float yaw_deg,
 
 /* ---- guard mode -------------------------------------------------------- */
 
-/* Wraps an angle in degrees into (-180, 180]. */
+/* Wraps an angle in degrees into (-180, 180]. remainderf is exact and
+ * bounded for any finite angle; subtracting 360 in a loop never ends on a
+ * huge one (1e30f - 360.0f == 1e30f), such as a broken estimate's yaw. */
 static float wrap_deg(float a) {
-  while (a > 180.0f) {
-    a -= 360.0f;
-  }
-  while (a <= -180.0f) {
-    a += 360.0f;
+  if (a > 180.0f || a <= -180.0f) {
+    a = remainderf(a, 360.0f); /* [-180, 180] */
+    if (a <= -180.0f) {
+      a = 180.0f;
+    }
   }
   return a;
 }
@@ -669,7 +671,9 @@ static int guard_tick(planner_t *p, uint32_t now_ms, float x, float y,
     if (!g->have_free) {
       g->have_free = 1;
       g->free_since_ms = now_ms;
-    } else if (ms_since(now_ms, g->free_since_ms) >= cfg->release_ms) {
+    }
+    /* Tested on the first free tick too: release_ms = 0 keeps no side. */
+    if (ms_since(now_ms, g->free_since_ms) >= cfg->release_ms) {
       g->side = 0;
       g->have_free = 0;
     }
