@@ -5,7 +5,8 @@
 #                           (needs CRAZYFLIE_BASE, a recursive firmware clone)
 #   make cload              flash build/cf2.bin (CLOAD_CMDS="-w radio://0/80/2M/E7E7E7E7E7")
 #   make arm                compile the core with the firmware's flags, print sizes
-#   make target-test        replay the planner vectors on an emulated STM32F405 (QEMU)
+#   make target-test        replay the planner vectors (both modes) on an emulated
+#                           STM32F405 (QEMU), instructions per call
 #   make sanitize           replay + fuzz the core on the host under ASan/UBSan
 #   make clean              remove build/ (needs no firmware checkout)
 #
@@ -54,10 +55,12 @@ CORE := planner sm nav_protocol
 CORE_SRC := $(addsuffix .c,$(CORE))
 CORE_HDR := planner.h sm.h nav_protocol.h
 
-# The planner contract's worked vectors (the tests' copy of the spec's file).
+# The planner contract's worked vectors (the tests' copy of the spec's file),
+# and the guard mode's (written by tests/gen_guard_vectors.py).
 VECTORS ?= ../tests/vectors/planner_vectors.json
+GUARD_VECTORS ?= ../tests/vectors/guard_vectors.json
 PYTHON ?= python3
-GEN := $(BUILD)/gen/planner_vectors.c
+GEN := $(BUILD)/gen/planner_vectors.c $(BUILD)/gen/guard_vectors.c
 
 # The firmware's own flags (tools/make/targets and the Kbuild files), as a
 # release build: single-precision FPU, -Os, warnings are errors.
@@ -93,7 +96,7 @@ FUZZ_ITERATIONS ?= 200000
 .PHONY: arm target-test target-build sanitize sanitize-build clean help
 
 help:
-	@sed -n '3,11p' Makefile
+	@sed -n '3,12p' Makefile
 
 # --- make arm: the core alone, with the firmware's flags --------------------
 ARM_OBJ := $(addprefix $(BUILD)/arm/,$(CORE:=.o))
@@ -128,15 +131,19 @@ arm: $(ARM_OBJ) $(BUILD)/arm/sizes.o $(BUILD)/arm/drone_core.o
 	  sub(/^nanonav_sizeof_/, "", $$4); \
 	  printf "sizeof(%s) = %d bytes%s\n", $$4, $$2, ($$4 == "sm_t") ? " (budget 1024)" : "" }'
 
-# --- the vectors as a C table -----------------------------------------------
-$(GEN): $(VECTORS) target/gen_vectors.py | $(BUILD)/gen
-	$(PYTHON) target/gen_vectors.py $(VECTORS) $@
+# --- the vectors as C tables -------------------------------------------------
+$(BUILD)/gen/planner_vectors.c: $(VECTORS) target/gen_vectors.py | $(BUILD)/gen
+	$(PYTHON) target/gen_vectors.py $(VECTORS) $@ paper
+
+$(BUILD)/gen/guard_vectors.c: $(GUARD_VECTORS) target/gen_vectors.py | $(BUILD)/gen
+	$(PYTHON) target/gen_vectors.py $(GUARD_VECTORS) $@ guard
 
 # --- make target-test: replay on the emulated STM32F405 ----------------------
-TARGET_SRC := $(CORE_SRC) target/replay.c target/fmt.c target/target_main.c \
-  target/startup.c $(GEN)
+TARGET_SRC := $(CORE_SRC) target/replay.c target/workload.c target/fmt.c \
+  target/target_main.c target/startup.c $(GEN)
 TARGET_OBJ := $(addprefix $(BUILD)/target/,$(notdir $(TARGET_SRC:.c=.o)))
-TARGET_HDR := $(CORE_HDR) target/replay.h target/fmt.h target/vectors.h target/semihost.h
+TARGET_HDR := $(CORE_HDR) target/replay.h target/workload.h target/fmt.h target/vectors.h \
+  target/semihost.h
 
 vpath %.c . target $(BUILD)/gen
 
@@ -152,8 +159,10 @@ target-test: $(BUILD)/target/runner.elf
 	timeout $(QEMU_TIMEOUT) $(QEMU) $(QEMU_FLAGS) -kernel $<
 
 # --- make sanitize: the same replay plus a fuzz run on the host -------------
-HOST_SRC := $(CORE_SRC) target/replay.c target/fmt.c target/fuzz.c target/host_main.c $(GEN)
-HOST_HDR := $(CORE_HDR) target/replay.h target/fmt.h target/vectors.h target/fuzz.h
+HOST_SRC := $(CORE_SRC) target/replay.c target/workload.c target/fmt.c target/fuzz.c \
+  target/host_main.c $(GEN)
+HOST_HDR := $(CORE_HDR) target/replay.h target/workload.h target/fmt.h target/vectors.h \
+  target/fuzz.h
 
 $(BUILD)/host/nanonav_check: $(HOST_SRC) $(HOST_HDR) | $(BUILD)/host
 	$(HOST_CC) $(HOST_CFLAGS) -I. -Itarget $(HOST_SRC) -lm -o $@

@@ -1,6 +1,7 @@
 """The drone's C as the drone gets it: built with the firmware's flags for the
-Cortex-M4, replayed on an emulated STM32F405 (QEMU netduinoplus2), and fuzzed
-on the host under ASan and UBSan (firmware_app/Makefile does the work).
+Cortex-M4, the planner vectors of both modes replayed on an emulated STM32F405
+(QEMU netduinoplus2), and fuzzed on the host under ASan and UBSan
+(firmware_app/Makefile does the work).
 
 Each test builds into its own temporary folder (BUILD=...), so concurrent
 runs never share objects. Without the ARM toolchain or QEMU the tests that
@@ -25,7 +26,10 @@ FIRMWARE = ROOT / "firmware_app"
 # 480 B; the STM32F405 has 1 MiB of flash and 192 KiB of RAM.
 FLASH_BUDGET = 12288  # bytes: planner + state machine + protocol
 STATE_BUDGET = 1024  # bytes: sizeof(sm_t), which holds the planner
-STEP_BUDGET = 3000  # instructions per planner_step, median
+# Instructions, median: per planner_step (paper mode), and in guard mode per
+# planner_tick and per planner_observe.
+STEP_BUDGET = 3000
+GUARD_VECTORS = ROOT / "tests" / "vectors" / "guard_vectors.json"
 
 pytestmark = pytest.mark.integration
 
@@ -45,7 +49,15 @@ def _require(*tools: str) -> None:
 
 def _make(goal: str, build: Path, timeout: float = 600) -> str:
     """Runs one goal of firmware_app/Makefile; returns stdout and stderr."""
-    cmd = ["make", "-C", str(FIRMWARE), goal, f"BUILD={build}", f"VECTORS={VECTORS}"]
+    cmd = [
+        "make",
+        "-C",
+        str(FIRMWARE),
+        goal,
+        f"BUILD={build}",
+        f"VECTORS={VECTORS}",
+        f"GUARD_VECTORS={GUARD_VECTORS}",
+    ]
     proc = subprocess.run(cmd, capture_output=True, text=True, timeout=timeout, check=False)
     out = proc.stdout + proc.stderr
     assert proc.returncode == 0, f"{' '.join(cmd)} failed ({proc.returncode}):\n{out[-6000:]}"
@@ -90,6 +102,27 @@ def test_planner_vectors_pass_on_the_emulated_stm32f405_within_the_step_budget(b
     assert "target-test: PASS" in out
     median = _number(r"instructions per planner_step: min \d+ median (\d+) max \d+", out)
     assert 0 < median <= STEP_BUDGET, f"median {median} instructions per planner_step"
+    # The guard mode: its vectors, then the workload with four remembered discs.
+    guard = re.search(
+        r"replay guard: (\d+) scenarios, (\d+) ticks, (\d+) observations, \d+ poses, "
+        r"(\d+) mismatches: PASS",
+        out,
+    )
+    assert guard, out[-3000:]
+    scenarios, ticks, observations, mismatches = (int(g) for g in guard.groups())
+    assert scenarios > 0 and ticks > 0 and observations > 0 and mismatches == 0
+    assert re.search(
+        r"workload guard: \d+ ticks, \d+ observations, 4 discs at the fewest, "
+        r"0 failures: PASS",
+        out,
+    ), out[-3000:]
+    for call in ("planner_tick", "planner_observe"):
+        for workload in ("guard vectors", "guard, 4 discs"):
+            what = f"{call} ({workload})"
+            median = _number(
+                rf"instructions per {re.escape(what)}: min \d+ median (\d+) max \d+", out
+            )
+            assert 0 < median <= STEP_BUDGET, f"median {median} instructions per {what}"
     # The SysTick calibration must agree with the nominal 1e9/168e6 ratio.
     ratio = re.search(r"-> (\d+\.\d+) instructions/tick", out)
     assert ratio and abs(float(ratio.group(1)) - 1e9 / 168e6) < 0.1, out[-3000:]
@@ -100,5 +133,11 @@ def test_core_survives_the_sanitizers_and_fuzzing_on_the_host(build):
     out = _make("sanitize", build)
     assert "runtime error" not in out and "AddressSanitizer" not in out, out[-6000:]
     assert re.search(r"replay: \d+ scenarios, [1-9]\d* steps, \d+ boxes, 0 mismatches: PASS", out)
+    assert re.search(
+        r"replay guard: \d+ scenarios, [1-9]\d* ticks, [1-9]\d* observations, \d+ poses, "
+        r"0 mismatches: PASS",
+        out,
+    ), out[-3000:]
+    assert re.search(r"workload guard: .* 0 failures: PASS", out), out[-3000:]
     assert re.search(r"fuzz: \d+ iterations, 0 violations: PASS", out), out[-3000:]
     assert "sanitize: PASS" in out

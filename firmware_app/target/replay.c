@@ -3,6 +3,7 @@
 #include <math.h>
 #include <stdbool.h>
 #include <stddef.h>
+#include <string.h>
 
 #include "fmt.h"
 #include "planner.h"
@@ -13,6 +14,7 @@
 
 typedef struct {
   const replay_platform_t *plat;
+  const vec_table_t *table;
   replay_result_t *res;
   int scenario;
   int call;
@@ -25,7 +27,9 @@ static void report(replay_ctx_t *c, const char *what, fmt_t *detail) {
   }
   fmt_t f;
   fmt_reset(&f);
-  fmt_str(&f, "MISMATCH scenario ");
+  fmt_str(&f, "MISMATCH ");
+  fmt_str(&f, c->table->name);
+  fmt_str(&f, " scenario ");
   fmt_int(&f, c->scenario);
   fmt_str(&f, " call ");
   fmt_int(&f, c->call);
@@ -89,21 +93,74 @@ static void check_output(replay_ctx_t *c, const planner_output_t *got,
 #undef CHECK_I
 }
 
+static void check_status(replay_ctx_t *c, int got, int exp) {
+  check_int(c, "status", got, exp);
+}
+
+/* The active discs in slot order against the expected ones. */
+static void check_discs(replay_ctx_t *c, const planner_t *p, const vec_call_t *call) {
+  int n = 0;
+  for (int i = 0; i < PLANNER_MEMORY_SLOTS; i++) {
+    const planner_disc_t *d = &p->guard.discs[i];
+    if (!d->active) {
+      continue;
+    }
+    if (n < call->disc_count) {
+      check_float(c, "disc x", d->x, call->discs[3 * n]);
+      check_float(c, "disc y", d->y, call->discs[3 * n + 1]);
+      check_float(c, "disc radius", d->radius, call->discs[3 * n + 2]);
+    }
+    n++;
+  }
+  check_int(c, "active discs", n, call->disc_count);
+}
+
 /* Starts from the defaults and applies the fields the scenario names. */
 static void scenario_config(const vec_scenario_t *sc, planner_config_t *cfg) {
   planner_config_default(cfg);
   int bit = 0;
-#define APPLY(field)                         \
-  if ((sc->cfg_mask & (1u << bit)) != 0u) {  \
-    cfg->field = sc->config.field;           \
-  }                                          \
+#define APPLY(field)                        \
+  if ((sc->cfg_mask & (1u << bit)) != 0u) { \
+    cfg->field = sc->config.field;          \
+  }                                         \
   bit++;
-  VEC_CONFIG_FIELDS(APPLY)
+#define APPLY_CLASSES(field)                      \
+  if ((sc->cfg_mask & (1u << bit)) != 0u) {       \
+    for (int k = 0; k < PLANNER_CLASSES; k++) {   \
+      cfg->field[k] = sc->config.field[k];        \
+    }                                             \
+  }                                               \
+  bit++;
+  VEC_CONFIG_FIELDS(APPLY, APPLY_CLASSES)
 #undef APPLY
+#undef APPLY_CLASSES
 }
 
 static uint32_t clock_now(const replay_platform_t *plat) {
   return plat->clock != NULL ? plat->clock() : 0u;
+}
+
+/* One call; returns its status (0 for the calls that have none). */
+static int run_call(planner_t *p, const vec_call_t *call, planner_output_t *out) {
+  const float *a = call->args;
+  switch (call->op) {
+    case VEC_OP_NONE:
+      planner_observe_none(p);
+      return PLANNER_OK;
+    case VEC_OP_BOX:
+      return planner_observe_box(p, a[0], a[1], a[2], a[3], a[4]);
+    case VEC_OP_STEP:
+      return planner_step(p, a[0], a[1], a[2], out);
+    case VEC_OP_POSE:
+      planner_record_pose(p, call->t_ms, a[0], a[1], a[2]);
+      return PLANNER_OK;
+    case VEC_OP_OBSERVE:
+      return planner_observe(p, call->cls, a[0], a[1], a[2], a[3], a[4], a[5], call->t_ms);
+    case VEC_OP_TICK:
+      return planner_tick(p, call->t_ms, a[0], a[1], a[2], out);
+    default:
+      return PLANNER_ERR_INVALID;
+  }
 }
 
 static void run_scenario(replay_ctx_t *c, const vec_scenario_t *sc) {
@@ -123,54 +180,52 @@ static void run_scenario(replay_ctx_t *c, const vec_scenario_t *sc) {
   for (int i = 0; i < sc->call_count; i++) {
     const vec_call_t *call = &sc->calls[i];
     c->call = i;
-    switch (call->op) {
-      case VEC_OP_NONE:
-        planner_observe_none(&p);
-        break;
-      case VEC_OP_BOX: {
-        const float *a = call->args;
-        uint32_t t0 = clock_now(c->plat);
-        /* The status is not part of the vectors: an invalid box must leave
-         * the state alone, which the next step's expectations check. */
-        (void)planner_observe_box(&p, a[0], a[1], a[2], a[3], a[4]);
-        uint32_t t1 = clock_now(c->plat);
-        if (res->box_samples < REPLAY_MAX_SAMPLES) {
-          res->box_ticks[res->box_samples++] = t1 - t0;
-        }
-        res->boxes++;
-        break;
-      }
-      case VEC_OP_STEP: {
-        planner_output_t out;
-        const float *a = call->args;
-        uint32_t t0 = clock_now(c->plat);
-        (void)planner_step(&p, a[0], a[1], a[2], &out);
-        uint32_t t1 = clock_now(c->plat);
-        if (res->step_samples < REPLAY_MAX_SAMPLES) {
-          res->step_ticks[res->step_samples++] = t1 - t0;
-        }
-        res->steps++;
-        check_output(c, &out, &call->expect);
-        break;
-      }
-      default:
-        report(c, "unknown op", NULL);
-        break;
+    if ((unsigned)call->op >= VEC_OP_COUNT) {
+      report(c, "unknown op", NULL);
+      continue;
+    }
+    planner_output_t out;
+    uint32_t t0 = clock_now(c->plat);
+    int rc = run_call(&p, call, &out);
+    uint32_t t1 = clock_now(c->plat);
+    if (res->samples[call->op] < REPLAY_MAX_SAMPLES) {
+      res->ticks[call->op][res->samples[call->op]++] = t1 - t0;
+    }
+    res->calls[call->op]++;
+    /* The paper vectors give no status: an invalid box must leave the state
+     * alone, which the next step's expectations check. */
+    if (call->op == VEC_OP_OBSERVE || call->op == VEC_OP_TICK) {
+      check_status(c, rc, call->rc);
+    }
+    if (call->op == VEC_OP_STEP || call->op == VEC_OP_TICK) {
+      check_output(c, &out, &call->expect);
+    }
+    if (call->check_discs) {
+      check_discs(c, &p, call);
     }
   }
 }
 
-int replay_run(const replay_platform_t *plat, replay_result_t *res) {
-  replay_ctx_t c = {.plat = plat, .res = res, .scenario = 0, .call = -1};
+/* The summary's counts, in print order; ops without calls are left out. */
+static const struct {
+  vec_op_t op;
+  const char *plural;
+} summary_ops[] = {{VEC_OP_STEP, " steps, "},     {VEC_OP_BOX, " boxes, "},
+                   {VEC_OP_TICK, " ticks, "},     {VEC_OP_OBSERVE, " observations, "},
+                   {VEC_OP_POSE, " poses, "}};
+
+int replay_run(const replay_platform_t *plat, const vec_table_t *table,
+               replay_result_t *res) {
+  replay_ctx_t c = {.plat = plat, .table = table, .res = res, .scenario = 0, .call = -1};
   res->scenarios = 0;
-  res->steps = 0;
-  res->boxes = 0;
   res->mismatches = 0;
-  res->step_samples = 0;
-  res->box_samples = 0;
-  for (int s = 0; s < vec_scenario_count; s++) {
+  for (int op = 0; op < VEC_OP_COUNT; op++) {
+    res->calls[op] = 0;
+    res->samples[op] = 0;
+  }
+  for (int s = 0; s < table->count; s++) {
     c.scenario = s;
-    run_scenario(&c, &vec_scenarios[s]);
+    run_scenario(&c, &table->scenarios[s]);
     res->scenarios++;
   }
   if (res->mismatches > REPLAY_MAX_REPORTS) {
@@ -181,19 +236,29 @@ int replay_run(const replay_platform_t *plat, replay_result_t *res) {
     fmt_str(&f, " more mismatches not shown");
     plat->write(f.buf);
   }
+  const bool pass =
+      res->mismatches == 0 && res->calls[VEC_OP_STEP] + res->calls[VEC_OP_TICK] > 0;
   fmt_t f;
   fmt_reset(&f);
-  fmt_str(&f, "replay: ");
+  /* The paper table's line keeps the form docs/firmware.md quotes. */
+  fmt_str(&f, "replay");
+  if (strcmp(table->name, "paper") != 0) {
+    fmt_str(&f, " ");
+    fmt_str(&f, table->name);
+  }
+  fmt_str(&f, ": ");
   fmt_int(&f, res->scenarios);
   fmt_str(&f, " scenarios, ");
-  fmt_int(&f, res->steps);
-  fmt_str(&f, " steps, ");
-  fmt_int(&f, res->boxes);
-  fmt_str(&f, " boxes, ");
+  for (unsigned k = 0; k < sizeof summary_ops / sizeof summary_ops[0]; k++) {
+    if (res->calls[summary_ops[k].op] > 0) {
+      fmt_int(&f, res->calls[summary_ops[k].op]);
+      fmt_str(&f, summary_ops[k].plural);
+    }
+  }
   fmt_int(&f, res->mismatches);
-  fmt_str(&f, res->mismatches == 0 && res->steps > 0 ? " mismatches: PASS" : " mismatches: FAIL");
+  fmt_str(&f, pass ? " mismatches: PASS" : " mismatches: FAIL");
   plat->write(f.buf);
-  return (res->mismatches == 0 && res->steps > 0) ? 0 : 1;
+  return pass ? 0 : 1;
 }
 
 replay_stats_t replay_stats(uint32_t *v, int n) {

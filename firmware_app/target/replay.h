@@ -1,5 +1,5 @@
 /*
- * Replays the shared planner vectors (vectors.h) through planner.c and
+ * Replays a table of planner vectors (vectors.h) through planner.c and
  * compares every expected field. The same file runs on the emulated
  * STM32F405 (target_main.c) and on the host under the sanitizers
  * (host_main.c); each supplies the two platform hooks below.
@@ -11,7 +11,7 @@
 
 #include "vectors.h"
 
-/* Samples kept per measured call; later calls are checked but not timed. */
+/* Samples kept per op; later calls are checked but not timed. */
 #define REPLAY_MAX_SAMPLES 1024
 /* Mismatch lines printed; the count goes on beyond. */
 #define REPLAY_MAX_REPORTS 40
@@ -23,23 +23,23 @@ typedef struct {
 
 typedef struct {
   int scenarios;
-  int steps;
-  int boxes;
-  int mismatches;        /* fields out of tolerance, plus setup failures */
-  int step_samples;      /* entries of step_ticks */
-  int box_samples;       /* entries of box_ticks */
-  uint32_t step_ticks[REPLAY_MAX_SAMPLES]; /* clock ticks per planner_step */
-  uint32_t box_ticks[REPLAY_MAX_SAMPLES];  /* ... per planner_observe_box */
+  int calls[VEC_OP_COUNT];   /* calls replayed, per vec_op_t */
+  int mismatches;            /* fields out of tolerance, plus setup failures */
+  int samples[VEC_OP_COUNT]; /* entries of ticks[op] */
+  uint32_t ticks[VEC_OP_COUNT][REPLAY_MAX_SAMPLES]; /* clock ticks per call */
 } replay_result_t;
 
 typedef struct {
   uint32_t min, median, max;
 } replay_stats_t;
 
-/* Runs every scenario; prints each mismatch and a summary line
- * "replay: N scenarios, N steps, N boxes, N mismatches: PASS|FAIL".
- * Returns 0 when everything matched. */
-int replay_run(const replay_platform_t *plat, replay_result_t *res);
+/* Runs every scenario of the table; prints each mismatch and a summary line
+ * "replay: N scenarios, N steps, N boxes, N mismatches: PASS|FAIL" (the
+ * paper table), "replay guard: N scenarios, N ticks, N observations,
+ * N poses, N mismatches: PASS|FAIL" (the guard table). Returns 0 when
+ * everything matched. */
+int replay_run(const replay_platform_t *plat, const vec_table_t *table,
+               replay_result_t *res);
 
 /* Sorts v (n > 0) in place and reads min / median (lower middle) / max. */
 replay_stats_t replay_stats(uint32_t *v, int n);

@@ -1,6 +1,8 @@
 /*
  * The bare-metal runner on QEMU's netduinoplus2: replays the planner vectors
- * (replay.c) and measures instructions per call with SysTick.
+ * of both modes (replay.c), runs the guard mode's workload with four
+ * remembered discs (workload.c), and measures instructions per call with
+ * SysTick.
  *
  * Under `-icount shift=0` each instruction advances QEMU's virtual clock by
  * 1 ns, and SysTick on the processor clock counts at 168 MHz, so one tick is
@@ -15,6 +17,7 @@
 #include "replay.h"
 #include "semihost.h"
 #include "sm.h"
+#include "workload.h"
 
 #define SYST_CSR (*(volatile uint32_t *)0xE000E010u)
 #define SYST_RVR (*(volatile uint32_t *)0xE000E014u)
@@ -28,7 +31,8 @@
 #define CAL_SHORT 50000u
 #define CAL_LONG 150000u
 
-/* The planner's budget, instructions per planner_step (median). */
+/* The planner's budget, median instructions per planner_step, and in guard
+ * mode per planner_tick and per planner_observe. */
 #define STEP_BUDGET 3000u
 
 static uint32_t clock_last;
@@ -132,7 +136,9 @@ static void print_stats(const calibration_t *cal, const char *what, uint32_t *ti
   write_line(f.buf);
 }
 
-static replay_result_t result; /* 8 KB of samples: static, not on the stack */
+/* 24 KB of samples each: static, not on the stack. */
+static replay_result_t result;
+static workload_result_t workload;
 
 void target_main(void) {
   systick_start();
@@ -140,10 +146,25 @@ void target_main(void) {
   calibration_t cal = calibrate();
 
   const replay_platform_t plat = {.write = write_line, .clock = systick_clock};
-  int rc = replay_run(&plat, &result);
+  int rc = replay_run(&plat, &vec_table_paper, &result);
+  print_stats(&cal, "planner_step", result.ticks[VEC_OP_STEP], result.samples[VEC_OP_STEP]);
+  print_stats(&cal, "planner_observe_box", result.ticks[VEC_OP_BOX],
+              result.samples[VEC_OP_BOX]);
 
-  print_stats(&cal, "planner_step", result.step_ticks, result.step_samples);
-  print_stats(&cal, "planner_observe_box", result.box_ticks, result.box_samples);
+  rc |= replay_run(&plat, &vec_table_guard, &result);
+  print_stats(&cal, "planner_tick (guard vectors)", result.ticks[VEC_OP_TICK],
+              result.samples[VEC_OP_TICK]);
+  print_stats(&cal, "planner_observe (guard vectors)", result.ticks[VEC_OP_OBSERVE],
+              result.samples[VEC_OP_OBSERVE]);
+  print_stats(&cal, "planner_record_pose (guard vectors)", result.ticks[VEC_OP_POSE],
+              result.samples[VEC_OP_POSE]);
+
+  rc |= workload_run(&plat, &workload);
+  print_stats(&cal, "planner_tick (guard, 4 discs)", workload.tick_ticks, workload.ticks);
+  print_stats(&cal, "planner_observe (guard, 4 discs)", workload.observe_ticks,
+              workload.observations);
+  print_stats(&cal, "planner_record_pose (guard, 4 discs)", workload.pose_ticks,
+              workload.ticks);
 
   fmt_t f;
   fmt_reset(&f);
@@ -154,7 +175,7 @@ void target_main(void) {
   fmt_str(&f, " bytes");
   write_line(f.buf);
   fmt_reset(&f);
-  fmt_str(&f, "budget: median instructions per planner_step <= ");
+  fmt_str(&f, "budget: median instructions per planner_step, planner_tick and planner_observe <= ");
   fmt_uint(&f, STEP_BUDGET);
   write_line(f.buf);
 

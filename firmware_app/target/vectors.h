@@ -1,7 +1,8 @@
 /*
- * The planner vectors as a C table. gen_vectors.py writes the data (into
- * build/gen/planner_vectors.c) from the shared planner_vectors.json; this
- * header is the layout both sides agree on.
+ * The planner vectors as C tables. gen_vectors.py writes the data (into
+ * build/gen/<name>_vectors.c) from a vectors JSON file: the shared
+ * planner_vectors.json of the paper mode, and guard_vectors.json of the
+ * guard mode; this header is the layout both sides agree on.
  */
 #ifndef NANONAV_VECTORS_H
 #define NANONAV_VECTORS_H
@@ -11,15 +12,29 @@
 #include "planner.h"
 
 typedef enum {
-  VEC_OP_NONE = 0, /* planner_observe_none */
-  VEC_OP_BOX = 1,  /* planner_observe_box(args[0..4]) */
-  VEC_OP_STEP = 2  /* planner_step(args[0..2]), then compare with expect */
+  VEC_OP_NONE = 0,    /* planner_observe_none */
+  VEC_OP_BOX = 1,     /* planner_observe_box(args[0..4]) */
+  VEC_OP_STEP = 2,    /* planner_step(args[0..2]), then compare with expect */
+  VEC_OP_POSE = 3,    /* planner_record_pose(t_ms, args[0..2]) */
+  VEC_OP_OBSERVE = 4, /* planner_observe(cls, args[0..5], t_ms): compare rc */
+  VEC_OP_TICK = 5,    /* planner_tick(t_ms, args[0..2]): compare rc, expect */
+  VEC_OP_COUNT
 } vec_op_t;
 
 typedef struct {
   vec_op_t op;
-  float args[5];           /* BOX: xm, ym, xM, yM, img_width; STEP: x, y, yaw_deg */
-  planner_output_t expect; /* STEP only */
+  int32_t cls;  /* OBSERVE: the class, or PLANNER_CLASS_NONE */
+  uint32_t t_ms; /* POSE, TICK: now_ms; OBSERVE: capture_ms */
+  int32_t rc;   /* OBSERVE, TICK: the expected status */
+  /* BOX: xm, ym, xM, yM, img_width; OBSERVE: xm, ym, xM, yM, img_w, img_h;
+   * STEP, POSE, TICK: x, y, yaw_deg */
+  float args[6];
+  planner_output_t expect; /* STEP, TICK */
+  /* After the call, when check_discs: the active discs in slot order,
+   * x, y, radius each. */
+  const float *discs;
+  int32_t disc_count;
+  int32_t check_discs;
 } vec_call_t;
 
 typedef struct {
@@ -31,12 +46,22 @@ typedef struct {
   int call_count;
 } vec_scenario_t;
 
-/* Bit order of vec_scenario_t.cfg_mask (gen_vectors.py uses the same list). */
-#define VEC_CONFIG_FIELDS(X) \
-  X(k_vel) X(alpha) X(beta) X(v_max) X(yaw_rate_max) X(dt) X(margin_px) \
-  X(risk_min) X(risk_max) X(target_radius)
+typedef struct {
+  const char *name; /* "paper", "guard": the summary line's label */
+  const vec_scenario_t *scenarios;
+  int count;
+} vec_table_t;
 
-extern const vec_scenario_t vec_scenarios[];
-extern const int vec_scenario_count;
+/* Bit order of vec_scenario_t.cfg_mask, the order of planner_config_t
+ * (gen_vectors.py has the same list). X: a scalar field, A: an array of
+ * PLANNER_CLASSES floats. */
+#define VEC_CONFIG_FIELDS(X, A) \
+  X(k_vel) X(alpha) X(beta) X(v_max) X(yaw_rate_max) X(dt) X(margin_px) \
+  X(risk_min) X(risk_max) X(target_radius) X(mode) X(focal_px) \
+  A(class_width) A(class_depth) A(class_height) X(clearance_m) X(gate_m) \
+  X(k_stop) X(memory_ms) X(release_ms) X(forget_frames)
+
+extern const vec_table_t vec_table_paper;
+extern const vec_table_t vec_table_guard;
 
 #endif /* NANONAV_VECTORS_H */

@@ -1,0 +1,608 @@
+"""The planner's guard mode (firmware_app/planner.h) again, in float64.
+
+An independent model for the guard vectors: written from the header's
+contract, with the C's constants where the header leaves a number open, in
+plain Python (the math module only), never calling the C. Beside the outputs
+it keeps two things the generator needs:
+
+- margins: for every discrete decision (a comparison whose two outcomes give
+  different outputs), how close the compared values came, relative to their
+  size. A decision closer than float32 can resolve may go the other way in
+  the C, so the generator drops such a scenario. Comparisons of integer
+  milliseconds (memory, release, history period) are exact in both and are
+  not counted, nor are min, max and clamps, whose outcomes meet at the tie.
+- covers: the behaviours a scenario exercised, by name, so that the tests can
+  check the vectors reach every one of them.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field, replace
+
+RAD_TO_DEG = 180.0 / math.pi
+
+# planner.h's constants (tests/test_guard.py checks them against the C).
+OK = 0
+ERR_INVALID = -1
+EVENT_NONE = 0
+EVENT_WAYPOINT_REACHED = 1
+EVENT_FINAL_REACHED = 2
+CLASS_NONE = 255
+CLASSES = 4
+MODE_GUARD = 1
+MEMORY_SLOTS = 6
+HISTORY = 16
+HISTORY_PERIOD_MS = 40
+MAX_WAYPOINTS = 16
+
+# The C's constants (planner.c, guard section), for the details the header
+# states only in words.
+RISK_FAR_M = 2.5
+RISK_NEAR_M = 0.5
+EDGE_PX = 0.5  # a box edge this close to the border counts as cut
+VIEW_INSET_DEG = 10.0  # "well inside the view"
+VIEW_NEAR_M = 0.4
+VIEW_FAR_M = 3.0
+TARGET_GAP_M = 0.05
+MIN_RADIUS_M = 0.1
+SWITCH_DEG = 90.0
+SWEEP_EPS_DEG = 0.5
+ASSOCIATION_M = 0.3  # the association gate: 0.3 m + 0.15 x range
+ASSOCIATION_PER_M = 0.15
+MIN_BOX_PX = 1.0
+MIN_IMAGE_PX = 1.0  # an image under a pixel is refused
+RANGE_MIN_M = 0.05
+RANGE_MAX_M = 20.0
+DEPTH_FLOOR_M = 1e-3
+ALL_ROUND = 360.0  # a sweep's result when no heading is free
+
+
+@dataclass(frozen=True)
+class GuardConfig:
+    """The fields the guard mode reads, with the C's defaults."""
+
+    v_max: float = 1.0
+    yaw_rate_max: float = 60.0
+    dt: float = 0.2
+    target_radius: float = 0.1
+    focal_px: float = 170.7
+    class_width: tuple[float, ...] = (0.5, 0.5, 1.0, 0.5)
+    class_depth: tuple[float, ...] = (0.5, 0.5, 0.5, 0.5)
+    class_height: tuple[float, ...] = (0.5, 1.0, 0.5, 1.5)
+    clearance_m: float = 0.25
+    gate_m: float = 0.3
+    k_stop: float = 1.0
+    memory_ms: int = 4000
+    release_ms: int = 500
+    forget_frames: int = 3
+
+    def with_overrides(self, overrides: dict) -> GuardConfig:
+        """The planner_config_t fields a scenario sets; paper-only ones ignored."""
+        known = {k: v for k, v in overrides.items() if k in self.__dataclass_fields__}
+        for name in ("class_width", "class_depth", "class_height"):
+            if name in known:
+                known[name] = tuple(known[name])
+        return replace(self, **known)
+
+
+@dataclass
+class Disc:
+    x: float = 0.0
+    y: float = 0.0
+    radius: float = 0.0
+    seen_ms: int = 0
+    active: bool = False
+    misses: int = 0
+    cls: int = 0
+
+
+@dataclass(frozen=True)
+class Pose:
+    t_ms: int
+    x: float
+    y: float
+    yaw_deg: float
+
+
+@dataclass(frozen=True)
+class Output:
+    v_forward: float
+    yaw_rate: float
+    safety: float
+    v_rep: float
+    risk: float
+    psi_r: float
+    psi_rep: float
+    waypoint_index: int
+    event: int
+    done: int
+
+
+@dataclass(frozen=True)
+class View:
+    """A disc as the steering sees it from the drone."""
+
+    bearing: float  # deg, world
+    half: float  # deg, half-width of the blocked interval
+    dist: float  # m, to the centre
+    radius: float  # m
+    cx: float
+    cy: float
+
+
+def u32(v: int) -> int:
+    return v & 0xFFFFFFFF
+
+
+def s32(v: int) -> int:
+    v = u32(v)
+    return v - (1 << 32) if v >= 1 << 31 else v
+
+
+def ms_since(now_ms: int, then_ms: int) -> int:
+    """Wrap-safe; a time stamp from the future counts as now."""
+    return max(s32(now_ms - then_ms), 0)
+
+
+def wrap_deg(a: float) -> float:
+    """(-180, 180]."""
+    a = math.remainder(a, 360.0)
+    return 180.0 if a <= -180.0 else a
+
+
+def is_float32(v: float) -> bool:
+    """v is exactly a (normal) float32 number."""
+    if v == 0.0:
+        return True
+    mantissa, exponent = math.frexp(v)
+    return -125 <= exponent <= 128 and (mantissa * 2**24).is_integer()
+
+
+def clamp(v: float, lo: float, hi: float) -> float:
+    return lo if v < lo else (hi if v > hi else v)
+
+
+@dataclass
+class Margins:
+    """The closest call among the decisions of a run."""
+
+    smallest: float = math.inf
+    where: str = ""
+    exact_ties: int = 0  # equal operands accepted as such (symmetric scenarios)
+
+    def note(self, a: float, b: float, what: str) -> None:
+        if math.isinf(a) or math.isinf(b):
+            return  # inf compares the same in any precision
+        rel = abs(a - b) / max(1.0, abs(a), abs(b))
+        if rel < self.smallest:
+            self.smallest = rel
+            self.where = what
+
+    def note_input(self, a: float, b: float, what: str) -> None:
+        """An input against a constant: exact, and so decided alike, when
+        both are float32 numbers (a box on a quarter-pixel grid)."""
+        if not (is_float32(a) and is_float32(b)):
+            self.note(a, b, what)
+
+    def lt(self, a: float, b: float, what: str) -> bool:
+        self.note(a, b, what)
+        return a < b
+
+    def gt(self, a: float, b: float, what: str) -> bool:
+        self.note(a, b, what)
+        return a > b
+
+    def le(self, a: float, b: float, what: str) -> bool:
+        self.note(a, b, what)
+        return a <= b
+
+    def ge(self, a: float, b: float, what: str) -> bool:
+        self.note(a, b, what)
+        return a >= b
+
+    def wrap_edge(self, a: float, what: str) -> float:
+        """wrap_deg(a) where the jump at +-180 deg changes an output."""
+        w = wrap_deg(a)
+        self.note(abs(w), 180.0, what)
+        return w
+
+
+@dataclass
+class GuardPlanner:
+    """planner_t in guard mode: the same state, the same four calls."""
+
+    cfg: GuardConfig = field(default_factory=GuardConfig)
+    # Accept an exact tie of the two sweeps (ties go left) as a decision:
+    # right only where every lateral quantity is exactly zero in any
+    # precision (a drone, obstacle and target on the x axis, yaw 0).
+    exact_ties: bool = False
+    waypoints: list[tuple[float, float]] = field(default_factory=list)
+    waypoint_index: int = 0
+    done: int = 0
+    safety: float = 1.0
+    v_rep: float = 0.0
+    risk: float = 0.0
+    discs: list[Disc] = field(default_factory=lambda: [Disc() for _ in range(MEMORY_SLOTS)])
+    history: list[Pose] = field(default_factory=list)  # oldest first
+    side: int = 0
+    have_free: bool = False
+    free_since_ms: int = 0
+    margins: Margins = field(default_factory=Margins)
+    covers: set[str] = field(default_factory=set)
+
+    # ---- the plan ------------------------------------------------------------
+
+    def set_waypoints(self, points: list[tuple[float, float]]) -> int:
+        if not 1 <= len(points) <= MAX_WAYPOINTS or not all(
+            math.isfinite(c) for p in points for c in p
+        ):
+            return ERR_INVALID
+        self.waypoints = list(points)
+        self.waypoint_index = 0
+        self.done = 0
+        return OK
+
+    def active_discs(self) -> list[tuple[float, float, float]]:
+        return [(d.x, d.y, d.radius) for d in self.discs if d.active]
+
+    # ---- poses -----------------------------------------------------------------
+
+    def record_pose(self, now_ms: int, x: float, y: float, yaw_deg: float) -> None:
+        if not all(math.isfinite(v) for v in (x, y, yaw_deg)):
+            self.covers.add("pose_ignored_invalid")
+            return
+        if self.history and ms_since(now_ms, self.history[-1].t_ms) < HISTORY_PERIOD_MS:
+            self.covers.add("pose_dropped")
+            return
+        self.history.append(Pose(u32(now_ms), x, y, yaw_deg))
+        del self.history[:-HISTORY]
+
+    def pose_at(self, t_ms: int) -> Pose | None:
+        """Interpolated between the recorded poses around t_ms; the oldest or
+        the newest outside the history."""
+        if not self.history:
+            return None
+        newer: Pose | None = None
+        for h in reversed(self.history):
+            if s32(t_ms - h.t_ms) >= 0:
+                if newer is None:
+                    self.covers.add("pose_newest")
+                    return h
+                span = u32(newer.t_ms - h.t_ms)
+                f = u32(t_ms - h.t_ms) / span if span > 0 else 0.0
+                turn = newer.yaw_deg - h.yaw_deg
+                # The shorter way round: which one is a decision once f > 0.
+                turn = self.margins.wrap_edge(turn, "yaw interpolation") if f > 0 else turn
+                self.covers.add("pose_interpolated")
+                return Pose(
+                    u32(t_ms),
+                    h.x + f * (newer.x - h.x),
+                    h.y + f * (newer.y - h.y),
+                    wrap_deg(h.yaw_deg + f * turn),
+                )
+            newer = h
+        self.covers.add("pose_oldest")
+        return newer
+
+    # ---- observations ------------------------------------------------------------
+
+    def observe(
+        self,
+        cls: int,
+        xm: float,
+        ym: float,
+        xM: float,
+        yM: float,
+        img_w: float,
+        img_h: float,
+        capture_ms: int,
+    ) -> int:
+        if cls == CLASS_NONE:
+            # Without an image size the view is unknown: nothing is forgotten.
+            if math.isfinite(img_w) and img_w >= MIN_IMAGE_PX:
+                cam = self.pose_at(capture_ms)
+                if cam is not None:
+                    self._observe_none(img_w, cam)
+            return OK
+        values = (xm, ym, xM, yM, img_w, img_h)
+        if (
+            not 0 <= cls < CLASSES
+            or not all(math.isfinite(v) for v in values)
+            or xM < xm
+            or yM < ym
+            or not img_w >= MIN_IMAGE_PX
+            or not img_h >= MIN_IMAGE_PX
+        ):
+            self.covers.add("observe_invalid")
+            return ERR_INVALID
+        cam = self.pose_at(capture_ms)
+        if cam is None:
+            self.covers.add("observe_without_pose")
+            return OK
+        self._observe_box(cls, xm, ym, xM, yM, img_w, img_h, capture_ms, cam)
+        return OK
+
+    def _observe_none(self, img_w: float, cam: Pose) -> None:
+        m = self.margins
+        half_view = math.atan(0.5 * img_w / self.cfg.focal_px) * RAD_TO_DEG - VIEW_INSET_DEG
+        for d in self.discs:
+            if not d.active:
+                continue
+            dx, dy = d.x - cam.x, d.y - cam.y
+            surface = math.hypot(dx, dy) - d.radius
+            bearing = wrap_deg(math.atan2(dy, dx) * RAD_TO_DEG - cam.yaw_deg)
+            if (
+                m.lt(abs(bearing), half_view, "in view: bearing")
+                and m.gt(surface, VIEW_NEAR_M, "in view: near")
+                and m.lt(surface, VIEW_FAR_M, "in view: far")
+            ):
+                d.misses += 1
+                if d.misses >= self.cfg.forget_frames:
+                    d.active = False
+                    self.covers.add("forgotten_in_view")
+                else:
+                    self.covers.add("miss_in_view")
+            else:
+                self.covers.add("empty_frame_out_of_view")
+
+    def _place(self, cls, xm, ym, xM, yM, img_w, img_h, cam) -> tuple[float, float, float]:
+        """Where a box puts an obstacle of class cls: centre x, y and range."""
+        cfg, m = self.cfg, self.margins
+        f = cfg.focal_px
+        c = 0.5 * img_w
+        width = cfg.class_width[cls]
+        bw = max(xM - xm, MIN_BOX_PX)
+        bh = max(yM - ym, MIN_BOX_PX)
+        for value, edge, what in (
+            (xm, EDGE_PX, "cut left"),
+            (xM, img_w - EDGE_PX, "cut right"),
+            (ym, EDGE_PX, "cut top"),
+            (yM, img_h - EDGE_PX, "cut bottom"),
+        ):
+            m.note_input(value, edge, what)
+        cut_left = xm <= EDGE_PX
+        cut_right = xM >= img_w - EDGE_PX
+        cut_vertical = ym <= EDGE_PX or yM >= img_h - EDGE_PX
+        range_w = f * width / bw
+        range_h = f * cfg.class_height[cls] / bh
+        if not cut_left and not cut_right:
+            rng = range_w
+            self.covers.add("range_from_width")
+        elif not cut_vertical:
+            rng = range_h
+            self.covers.add("range_from_height")
+        else:
+            rng = min(range_w, range_h)
+            self.covers.add("range_smaller_of_both")
+        rng = clamp(rng, RANGE_MIN_M, RANGE_MAX_M)
+
+        half_angle = math.atan(0.5 * width / rng) * RAD_TO_DEG
+        if cut_left and not cut_right:
+            bearing = math.atan((c - xM) / f) * RAD_TO_DEG + half_angle
+            self.covers.add("cut_by_left_edge")
+        elif cut_right and not cut_left:
+            bearing = math.atan((c - xm) / f) * RAD_TO_DEG - half_angle
+            self.covers.add("cut_by_right_edge")
+        else:
+            bearing = math.atan((c - 0.5 * (xm + xM)) / f) * RAD_TO_DEG
+            if cut_left:
+                self.covers.add("box_fills_view")
+        centre = rng + 0.5 * cfg.class_depth[cls]
+        heading = (cam.yaw_deg + bearing) / RAD_TO_DEG
+        return cam.x + centre * math.cos(heading), cam.y + centre * math.sin(heading), rng
+
+    def _associate(self, ox: float, oy: float, gate: float) -> int:
+        """The remembered disc nearest (ox, oy) within the gate, or -1."""
+        match, best = -1, gate
+        for i, d in enumerate(self.discs):
+            if d.active:
+                dist = math.hypot(d.x - ox, d.y - oy)
+                if self.margins.lt(dist, best, "association"):
+                    best, match = dist, i
+        return match
+
+    def _observe_box(self, cls, xm, ym, xM, yM, img_w, img_h, capture_ms, cam) -> None:
+        cfg = self.cfg
+        box = (xm, ym, xM, yM, img_w, img_h)
+        ox, oy, rng = self._place(cls, *box, cam)
+        match = self._associate(ox, oy, ASSOCIATION_M + ASSOCIATION_PER_M * rng)
+        keep = cls
+        if match >= 0:
+            widest = self.discs[match].cls
+            self.margins.note_input(cfg.class_width[widest], cfg.class_width[cls], "class width")
+            if cfg.class_width[widest] > cfg.class_width[cls]:
+                # The disc keeps the widest class it was seen as; the box is
+                # placed as that class.
+                keep = widest
+                ox, oy, rng = self._place(keep, *box, cam)
+                self.covers.add("kept_widest_class")
+        if match >= 0:
+            d = self.discs[match]
+            d.x += 0.5 * (ox - d.x)
+            d.y += 0.5 * (oy - d.y)
+            self.covers.add("refined")
+        else:
+            free = [i for i, d in enumerate(self.discs) if not d.active]
+            if free:
+                d = self.discs[free[0]]
+                self.covers.add("another_disc" if len(free) < MEMORY_SLOTS else "new_disc")
+            else:
+                # The one seen least recently; of equal ages, the last.
+                ages = [ms_since(capture_ms, d.seen_ms) for d in self.discs]
+                oldest = max(i for i, age in enumerate(ages) if age == max(ages))
+                d = self.discs[oldest]
+                self.covers.add("replaced_least_recent")
+            d.x, d.y = ox, oy
+        d.radius = 0.5 * math.hypot(cfg.class_width[keep], cfg.class_depth[keep])
+        d.seen_ms = u32(capture_ms)
+        d.active = True
+        d.misses = 0
+        d.cls = keep
+
+    # ---- the control tick ----------------------------------------------------------
+
+    def _output(self, v=0.0, yaw_rate=0.0, psi_r=0.0, psi_rep=0.0, event=EVENT_NONE) -> Output:
+        return Output(
+            v,
+            yaw_rate,
+            self.safety,
+            self.v_rep,
+            self.risk,
+            psi_r,
+            psi_rep,
+            self.waypoint_index,
+            event,
+            self.done,
+        )
+
+    def _sweep(self, views: list[View], goal: float, side: int) -> tuple[float, float, bool]:
+        """Sweeps the heading from goal past every blocked interval towards
+        side: (swept angle, heading, False), or (ALL_ROUND, heading, True)
+        when no heading is free."""
+        m = self.margins
+        swept, h = 0.0, goal
+        for _ in range(len(views) + 1):
+            moved = False
+            for v in views:
+                off = wrap_deg(h - v.bearing)
+                if m.lt(abs(off), v.half, "sweep: inside an interval"):
+                    step = v.half + SWEEP_EPS_DEG - side * off
+                    swept += step
+                    h = wrap_deg(h + side * step)
+                    moved = True
+            if not moved:
+                return swept, h, False
+        return ALL_ROUND, h, True
+
+    def tick(self, now_ms: int, x: float, y: float, yaw_deg: float) -> tuple[int, Output]:
+        if not all(math.isfinite(v) for v in (x, y, yaw_deg)):
+            self.covers.add("tick_invalid")
+            return ERR_INVALID, self._output()
+        cfg, m = self.cfg, self.margins
+        for d in self.discs:
+            if d.active and ms_since(now_ms, d.seen_ms) > cfg.memory_ms:
+                d.active = False
+                self.covers.add("expired")
+        if self.done or not self.waypoints:
+            self.covers.add("tick_done" if self.done else "tick_without_plan")
+            return OK, self._output()
+        tx, ty = self.waypoints[self.waypoint_index]
+        dist = math.hypot(tx - x, ty - y)
+        if m.lt(dist, cfg.target_radius, "waypoint radius"):
+            if self.waypoint_index + 1 < len(self.waypoints):
+                self.waypoint_index += 1
+                self.covers.add("waypoint_reached")
+                return OK, self._output(event=EVENT_WAYPOINT_REACHED)
+            self.done = 1
+            self.covers.add("final_reached")
+            return OK, self._output(event=EVENT_FINAL_REACHED)
+        goal = math.atan2(ty - y, tx - x) * RAD_TO_DEG
+
+        views: list[View] = []
+        surfaces: list[float] = []  # of the views' discs
+        for d in self.discs:
+            if not d.active:
+                continue
+            dx, dy = d.x - x, d.y - y
+            dd = math.hypot(dx, dy)
+            if m.gt(dd - d.radius, dist + cfg.gate_m, "gate"):
+                self.covers.add("gated_beyond_target")
+                continue
+            inflated = d.radius + cfg.clearance_m
+            to_target = math.hypot(tx - d.x, ty - d.y)
+            if m.lt(to_target, inflated + TARGET_GAP_M, "target inside the disc"):
+                inflated = to_target - TARGET_GAP_M
+                if m.lt(inflated, MIN_RADIUS_M, "target on the disc"):
+                    self.covers.add("target_on_disc")
+                    continue
+                self.covers.add("target_inside_shrinks")
+            radius = min(d.radius, inflated)
+            if m.gt(dd, inflated, "outside the inflated disc"):
+                half = math.asin(inflated / dd) * RAD_TO_DEG
+            else:
+                depth = clamp((inflated - dd) / max(inflated - radius, DEPTH_FLOOR_M), 0.0, 1.0)
+                half = 90.0 + 45.0 * depth
+                self.covers.add("inside_inflated")
+            views.append(View(math.atan2(dy, dx) * RAD_TO_DEG, half, dd, radius, d.x, d.y))
+            surfaces.append(dd - d.radius)
+        nearest = min(surfaces, default=math.inf)
+
+        heading = goal
+        blocked = False
+        for v in views:
+            # The C's `blocked = blocked || ...`: nothing decided past the first.
+            if m.lt(abs(wrap_deg(goal - v.bearing)), v.half, "target bearing blocked"):
+                blocked = True
+                break
+        if blocked:
+            self.covers.add("blocked")
+            self.have_free = False
+            left, h_left, left_all_round = self._sweep(views, goal, 1)
+            right, h_right, right_all_round = self._sweep(views, goal, -1)
+            if self.side == 0:
+                self.side = self._choose_side(left, right)
+                self.covers.add("side_chosen_left" if self.side > 0 else "side_chosen_right")
+            elif self.side > 0 and m.gt(left, right + SWITCH_DEG, "side switch"):
+                self.side = -1
+                self.covers.add("side_switched")
+            elif self.side < 0 and m.gt(right, left + SWITCH_DEG, "side switch"):
+                self.side = 1
+                self.covers.add("side_switched")
+            elif (right < left) != (self.side < 0):
+                # Not a decision of the C (the side is kept either way).
+                self.covers.add("side_held_against_smaller_sweep")
+            heading = h_left if self.side > 0 else h_right
+            if self._all_round(left, left_all_round) and self._all_round(right, right_all_round):
+                # Hemmed in: away from the nearest disc (of equal ones, the first).
+                nearest_i = 0
+                for i in range(1, len(surfaces)):
+                    if m.lt(surfaces[i], surfaces[nearest_i], "nearest disc"):
+                        nearest_i = i
+                heading = wrap_deg(views[nearest_i].bearing + 180.0)
+                self.covers.add("hemmed_in_backs_away")
+        elif self.side != 0:
+            if not self.have_free:
+                self.have_free = True
+                self.free_since_ms = u32(now_ms)
+                self.covers.add("bearing_free")
+            if ms_since(now_ms, self.free_since_ms) >= cfg.release_ms:
+                self.side = 0
+                self.have_free = False
+                self.covers.add("side_released")
+
+        error = m.wrap_edge(heading - yaw_deg, "heading error")
+        yaw = yaw_deg / RAD_TO_DEG
+        ux, uy = math.cos(yaw), math.sin(yaw)
+        run = math.inf
+        for v in views:
+            b = (v.cx - x) * ux + (v.cy - y) * uy
+            c2 = v.dist * v.dist - v.radius * v.radius
+            if m.gt(b, 0.0, "disc ahead") and m.ge(b * b, c2, "heading hits the disc"):
+                run = min(run, b - math.sqrt(b * b - c2) if c2 > 0.0 else 0.0)
+        v_d = min(cfg.v_max, dist) * max(0.0, math.cos(error / RAD_TO_DEG))
+        if cfg.k_stop * run < v_d:
+            self.covers.add("speed_capped_by_free_run")
+        v_d = min(v_d, cfg.k_stop * run)
+        yaw_rate = clamp(error / cfg.dt, -cfg.yaw_rate_max, cfg.yaw_rate_max)
+        if v_d == 0.0 and yaw_rate != 0.0:
+            self.covers.add("turn_in_place")
+        psi_r = m.wrap_edge(goal - yaw_deg, "target bearing")
+        psi_rep = m.wrap_edge(heading - goal, "repulsive yaw")
+        self.risk = clamp((RISK_FAR_M - nearest) / (RISK_FAR_M - RISK_NEAR_M), 0.0, 1.0)
+        self.safety = 1.0 - self.risk
+        self.v_rep = float(self.side)
+        return OK, self._output(v_d, yaw_rate, psi_r, psi_rep)
+
+    def _all_round(self, swept: float, exact: bool) -> bool:
+        """The C's swept >= 360: exact for a sweep that found no heading, a
+        decision for one that found it that far round."""
+        return exact or self.margins.ge(swept, ALL_ROUND, "swept all round")
+
+    def _choose_side(self, left: float, right: float) -> int:
+        """The side a first blocking chooses: the smaller sweep, ties left."""
+        if left == right and self.exact_ties:
+            self.margins.exact_ties += 1
+            self.covers.add("side_tie_goes_left")
+            return 1
+        return -1 if self.margins.lt(right, left, "side choice") else 1
