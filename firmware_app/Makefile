@@ -92,6 +92,9 @@ HOST_CFLAGS := -std=gnu11 -g -O1 -fno-math-errno \
 SAN_ENV := ASAN_OPTIONS=detect_leaks=1:abort_on_error=0:halt_on_error=1 \
   UBSAN_OPTIONS=print_stacktrace=1:halt_on_error=1
 FUZZ_ITERATIONS ?= 200000
+# A hang (a loop that never ends on a hostile input) fails the run instead of
+# stalling it; the run takes a few seconds.
+SANITIZE_TIMEOUT ?= 300
 
 .PHONY: arm target-test target-build sanitize sanitize-build clean help
 
@@ -170,7 +173,7 @@ $(BUILD)/host/nanonav_check: $(HOST_SRC) $(HOST_HDR) | $(BUILD)/host
 sanitize-build: $(BUILD)/host/nanonav_check
 
 sanitize: $(BUILD)/host/nanonav_check
-	$(SAN_ENV) $(abspath $<) $(FUZZ_ITERATIONS)
+	$(SAN_ENV) timeout $(SANITIZE_TIMEOUT) $(abspath $<) $(FUZZ_ITERATIONS)
 
 $(BUILD)/arm $(BUILD)/gen $(BUILD)/target $(BUILD)/host:
 	mkdir -p $@

@@ -31,6 +31,10 @@ STATE_BUDGET = 1024  # bytes: sizeof(sm_t), which holds the planner
 STEP_BUDGET = 3000
 GUARD_VECTORS = ROOT / "tests" / "vectors" / "guard_vectors.json"
 
+# The float functions of <math.h> the core may call (as name without the f).
+LIBM = {"sin", "cos", "tan", "asin", "acos", "atan", "atan2", "sqrt", "fmin", "fmax", "fabs"}
+LIBM |= {"round", "floor", "ceil", "remainder", "fmod", "hypot", "exp", "log"}
+
 pytestmark = pytest.mark.integration
 
 
@@ -85,6 +89,21 @@ def test_core_fits_the_flash_and_ram_budget_with_firmware_flags(build):
     planner_size = _number(r"sizeof\(planner_t\) = (\d+) bytes", out)
     assert 0 < flash <= FLASH_BUDGET, f"core flash {flash} B > {FLASH_BUDGET} B"
     assert 0 < planner_size < sm_size <= STATE_BUDGET, f"sizeof(sm_t) = {sm_size} B"
+    # All state is the caller's (no file-scope data) and nothing is allocated:
+    # the objects call only libm, memcpy / memset and each other.
+    assert _number(r"nanonav core static RAM \(data\+bss\): (\d+) bytes", out) == 0
+    objects = [build / "arm" / f"{name}.o" for name in ("planner", "sm", "nav_protocol")]
+    nm = [shutil.which("arm-none-eabi-nm") or "arm-none-eabi-nm"]
+    undefined = subprocess.run(
+        [*nm, "-u", *map(str, objects)], capture_output=True, text=True, check=True
+    ).stdout.split()
+    defined = subprocess.run(
+        [*nm, "--defined-only", *map(str, objects)], capture_output=True, text=True, check=True
+    ).stdout.split()
+    external = {s for s in undefined if not s.endswith(":") and s != "U"} - set(defined)
+    allowed = {"memcpy", "memset"}
+    libm = {s for s in external if s.rstrip("f") in LIBM}
+    assert external - libm - allowed == set(), f"the core calls {sorted(external - libm)}"
 
 
 @pytest.mark.target

@@ -33,13 +33,21 @@ typedef struct {
   uint16_t cmd_seq;
   uint32_t frame_seq;
   uint8_t plan_id;
-  /* A free-running planner for raw planner calls. */
+  /* Free-running planners for raw planner calls: one started in the paper
+   * mode, one in the guard mode (set_config may switch either). */
   planner_t planner;
+  planner_t guard;
+  uint32_t planner_now_ms; /* their clock, jumping and wrapping */
   /* Coverage, printed at the end. */
   uint64_t ticks_in_state[4];
   uint64_t setpoints[6];
   uint64_t decoded_ok;
   uint64_t packets_accepted;
+  uint64_t guard_ticks;     /* planner_tick calls in guard mode that drove */
+  uint64_t guard_steering;  /* ... with a committed side */
+  uint64_t guard_observed;  /* planner_observe calls in guard mode accepted */
+  uint64_t guard_refused;   /* ... refused */
+  int guard_discs_most;     /* most discs remembered at once */
 } fuzz_t;
 
 /* xorshift64*: tiny, fixed-seed, good enough to pick bytes. */
@@ -405,6 +413,34 @@ static void step_iteration(fuzz_t *z) {
 
 /* ---- raw planner calls with random floats ---------------------------------- */
 
+/* One field of cfg made odd: a float non-finite, negative, zero or merely
+ * plausible; mode or a count a hostile integer. Huge finite floats that pass
+ * planner_config_check (k_vel = 1e30 would before its bound) are left out. */
+static void mutate_config(fuzz_t *z, planner_config_t *cfg) {
+  float *floats[] = {&cfg->k_vel,     &cfg->alpha,     &cfg->beta,
+                     &cfg->v_max,     &cfg->yaw_rate_max, &cfg->dt,
+                     &cfg->margin_px, &cfg->risk_min,  &cfg->risk_max,
+                     &cfg->target_radius, &cfg->focal_px, &cfg->class_width[0],
+                     &cfg->class_depth[1], &cfg->class_height[2], &cfg->clearance_m,
+                     &cfg->gate_m,    &cfg->k_stop};
+  static const float odd[] = {NAN, INFINITY, -INFINITY, 0.0f, -1.0f, 1.0f, 2.0f};
+  static const int32_t modes[] = {-1, 0, 1, 2, INT32_MAX, INT32_MIN};
+  static const uint32_t counts[] = {0u, 1u, 100u, 101u, 60000u, 600001u, UINT32_MAX};
+  const uint32_t n_floats = sizeof floats / sizeof floats[0];
+  const uint32_t field = rnd_below(z, n_floats + 4);
+  if (field < n_floats) {
+    *floats[field] = rnd_below(z, 2) ? odd[rnd_below(z, sizeof odd / sizeof odd[0])]
+                                     : rnd_uniform(z, -1.0f, 5.0f);
+  } else if (field == n_floats) {
+    cfg->mode = modes[rnd_below(z, sizeof modes / sizeof modes[0])];
+  } else {
+    uint32_t *count = field == n_floats + 1   ? &cfg->memory_ms
+                      : field == n_floats + 2 ? &cfg->release_ms
+                                              : &cfg->forget_frames;
+    *count = counts[rnd_below(z, sizeof counts / sizeof counts[0])];
+  }
+}
+
 static void planner_iteration(fuzz_t *z) {
   /* Half on the state machine's own planner, as a DETECTION would reach it. */
   planner_t *p = rnd_below(z, 2) == 0 ? &z->sm.planner : &z->planner;
@@ -455,14 +491,8 @@ static void planner_iteration(fuzz_t *z) {
     default: {
       planner_config_t cfg;
       planner_config_default(&cfg);
-      float *fields = &cfg.k_vel; /* planner_config_t is ten floats */
-      /* Non-finite, negative, zero or plausible values. Huge finite ones
-       * (k_vel = 1e30) pass planner_config_check and overflow v_rep to inf:
-       * a range the check does not bound, left out here on purpose. */
-      static const float odd[] = {NAN, INFINITY, -INFINITY, 0.0f, -1.0f, 1.0f, 2.0f};
-      fields[rnd_below(z, sizeof cfg / sizeof(float))] =
-          rnd_below(z, 2) ? odd[rnd_below(z, sizeof odd / sizeof odd[0])]
-                          : rnd_uniform(z, -1.0f, 5.0f);
+      cfg.mode = p->cfg.mode; /* the state machine's planner stays in its mode */
+      mutate_config(z, &cfg);
       int rc = planner_set_config(p, &cfg);
       if (rc != PLANNER_OK && memcmp(&before, p, sizeof before) != 0) {
         violation(z, "planner_set_config changed the state on error");
@@ -470,6 +500,198 @@ static void planner_iteration(fuzz_t *z) {
       break;
     }
   }
+}
+
+/* ---- the calls the state machine makes, in either mode ---------------------- */
+
+/* The planners' clock: mostly 10 ms ticks, sometimes a stall, a step back
+ * (a time stamp from the future) or a jump of half the uint32 range. */
+static void advance_planner_clock(fuzz_t *z) {
+  uint32_t r = rnd_below(z, 100);
+  if (r < 85) {
+    z->planner_now_ms += 10u + rnd_below(z, 5);
+  } else if (r < 93) {
+    z->planner_now_ms += rnd_below(z, 6000);
+  } else if (r < 98) {
+    z->planner_now_ms -= rnd_below(z, 500);
+  } else {
+    z->planner_now_ms += 0x7FFFFFFFu + rnd_below(z, 3);
+  }
+}
+
+/* A pose value: mostly plausible metres or degrees, now and then hostile. */
+static float rnd_pose(fuzz_t *z, float span) {
+  return rnd_below(z, 12) == 0 ? rnd_float(z) : rnd_uniform(z, -span, span);
+}
+
+static bool finite3(float a, float b, float c) { return isfinite(a) && isfinite(b) && isfinite(c); }
+
+/* The guard's memory stays within its bounds whatever it was fed. */
+static void check_guard_state(fuzz_t *z, const planner_t *p) {
+  const planner_guard_t *g = &p->guard;
+  int active = 0;
+  for (int i = 0; i < PLANNER_MEMORY_SLOTS; i++) {
+    const planner_disc_t *d = &g->discs[i];
+    if (!d->active) {
+      continue;
+    }
+    active++;
+    if (!isfinite(d->x) || !isfinite(d->y) || !(d->radius > 0.0f) || !isfinite(d->radius) ||
+        d->cls >= PLANNER_CLASSES) {
+      violation(z, "guard: a remembered disc is not finite or of no class");
+    }
+  }
+  if (active > z->guard_discs_most) {
+    z->guard_discs_most = active;
+  }
+  if (g->history_count > PLANNER_HISTORY || g->history_head >= PLANNER_HISTORY ||
+      g->side < -1 || g->side > 1) {
+    violation(z, "guard: pose history or side out of range");
+  }
+}
+
+static void check_tick_output(fuzz_t *z, const planner_t *p, const planner_output_t *o) {
+  check_planner_output(z, p, o);
+  if (p->cfg.mode != PLANNER_MODE_GUARD) {
+    return;
+  }
+  /* A tick that drives reports the committed side (one that outputs zeros
+   * repeats the last state, the paper mode's filter after a mode switch). */
+  const bool drove = p->waypoint_count > 0 && !p->done && o->event == PLANNER_EVENT_NONE;
+  if (drove && o->v_rep != (float)p->guard.side) {
+    violation(z, "guard: v_rep is not the committed side");
+  }
+  if (!(o->psi_r > -180.0f && o->psi_r <= 180.0f) ||
+      !(o->psi_rep > -180.0f && o->psi_rep <= 180.0f)) {
+    violation(z, "guard: psi_r or psi_rep outside (-180, 180]");
+  }
+}
+
+/* A frame as a DETECTION brings it, or a hostile one. */
+static int observe_random(fuzz_t *z, planner_t *p, bool *valid) {
+  static const int classes[] = {0, 1, 2, 3, PLANNER_CLASS_NONE, PLANNER_CLASS_NONE, -1, 4, 254};
+  const int cls = rnd_below(z, 4) != 0 ? (int)rnd_below(z, PLANNER_CLASSES)
+                                        : classes[rnd_below(z, sizeof classes / sizeof classes[0])];
+  float box[4], img_w = FUZZ_IMG_W, img_h = FUZZ_IMG_H;
+  if (rnd_below(z, 6) == 0) {
+    for (int i = 0; i < 4; i++) {
+      box[i] = rnd_float(z);
+    }
+    if (rnd_below(z, 2) == 0) {
+      img_w = rnd_float(z);
+      img_h = rnd_float(z);
+    }
+  } else {
+    const float a = rnd_uniform(z, 0.0f, FUZZ_IMG_W), b = rnd_uniform(z, 0.0f, FUZZ_IMG_W);
+    const float c = rnd_uniform(z, 0.0f, FUZZ_IMG_H), d = rnd_uniform(z, 0.0f, FUZZ_IMG_H);
+    box[0] = fminf(a, b);
+    box[1] = fminf(c, d);
+    box[2] = rnd_below(z, 8) == 0 ? 0.0f : fmaxf(a, b); /* now and then inverted */
+    box[3] = fmaxf(c, d);
+  }
+  /* Mostly a frame a few hundred ms old; sometimes from the future, or
+   * older than any history. */
+  uint32_t r = rnd_below(z, 10);
+  const uint32_t capture = r < 7   ? z->planner_now_ms - rnd_below(z, 700)
+                           : r < 9 ? z->planner_now_ms + rnd_below(z, 100)
+                                   : (uint32_t)rnd(z);
+  const bool sized = isfinite(img_w) && isfinite(img_h) && img_w >= 1.0f && img_h >= 1.0f;
+  *valid = cls == PLANNER_CLASS_NONE ||
+           (cls >= 0 && cls < PLANNER_CLASSES && sized && isfinite(box[0]) && isfinite(box[1]) &&
+            isfinite(box[2]) && isfinite(box[3]) && box[2] >= box[0] && box[3] >= box[1]);
+  return planner_observe(p, cls, box[0], box[1], box[2], box[3], img_w, img_h, capture);
+}
+
+static void mode_iteration(fuzz_t *z) {
+  planner_t *p = rnd_below(z, 4) == 0 ? &z->planner : &z->guard;
+  planner_t before;
+  memcpy(&before, p, sizeof before);
+  advance_planner_clock(z);
+  const uint32_t now = z->planner_now_ms;
+  switch (rnd_below(z, 16)) {
+    case 0:
+    case 1:
+    case 2:
+    case 3: {
+      const float x = rnd_pose(z, 6.0f), y = rnd_pose(z, 6.0f), yaw = rnd_pose(z, 200.0f);
+      planner_record_pose(p, now, x, y, yaw);
+      if (!finite3(x, y, yaw) && memcmp(&before, p, sizeof before) != 0) {
+        violation(z, "planner_record_pose changed the state for a non-finite pose");
+      }
+      break;
+    }
+    case 4:
+    case 5:
+    case 6:
+    case 7: {
+      bool valid;
+      int rc = observe_random(z, p, &valid);
+      if (rc != PLANNER_OK && rc != PLANNER_ERR_INVALID) {
+        violation(z, "planner_observe returned an unknown status");
+      } else if ((rc == PLANNER_OK) != valid) {
+        violation(z, valid ? "planner_observe refused a valid frame"
+                           : "planner_observe accepted an invalid frame");
+      } else if (rc != PLANNER_OK && memcmp(&before, p, sizeof before) != 0) {
+        violation(z, "planner_observe changed the state on error");
+      }
+      if (p->cfg.mode == PLANNER_MODE_GUARD) {
+        z->guard_observed += rc == PLANNER_OK;
+        z->guard_refused += rc != PLANNER_OK;
+      }
+      break;
+    }
+    case 8:
+    case 9:
+    case 10:
+    case 11:
+    case 12: {
+      const float x = rnd_pose(z, 6.0f), y = rnd_pose(z, 6.0f), yaw = rnd_pose(z, 200.0f);
+      planner_output_t out;
+      memset(&out, 0x5A, sizeof out);
+      int rc = planner_tick(p, now, x, y, yaw, &out);
+      if (rc == PLANNER_OK) {
+        check_tick_output(z, p, &out);
+        if (p->cfg.mode == PLANNER_MODE_GUARD && p->waypoint_count > 0 && !p->done) {
+          z->guard_ticks++;
+          z->guard_steering += p->guard.side != 0;
+        }
+      } else if (rc != PLANNER_ERR_INVALID || finite3(x, y, yaw)) {
+        violation(z, "planner_tick: an error for a finite pose, or an unknown status");
+      } else if (memcmp(&before, p, sizeof before) != 0 || out.v_forward != 0.0f ||
+                 out.yaw_rate != 0.0f) {
+        violation(z, "planner_tick: a non-finite pose moved the drone or changed the state");
+      }
+      break;
+    }
+    case 13:
+    case 14: {
+      float xy[2 * PLANNER_MAX_WAYPOINTS];
+      const int count = 1 + (int)rnd_below(z, 4);
+      for (int i = 0; i < 2 * count; i++) {
+        xy[i] = rnd_uniform(z, -5.0f, 5.0f);
+      }
+      if (planner_set_waypoints(p, xy, count) != PLANNER_OK) {
+        violation(z, "planner_set_waypoints refused a valid plan");
+      }
+      break;
+    }
+    default: {
+      /* The planner's own mode's defaults, one field made odd. */
+      planner_config_t cfg;
+      planner_config_default(&cfg);
+      cfg.mode = p == &z->guard ? PLANNER_MODE_GUARD : PLANNER_MODE_PAPER;
+      mutate_config(z, &cfg);
+      int rc = planner_set_config(p, &cfg);
+      if (rc != PLANNER_OK && memcmp(&before, p, sizeof before) != 0) {
+        violation(z, "planner_set_config changed the state on error");
+      }
+      if (rnd_below(z, 8) == 0) {
+        planner_reset_filters(p);
+      }
+      break;
+    }
+  }
+  check_guard_state(z, p);
 }
 
 static void summary(fuzz_t *z) {
@@ -491,6 +713,18 @@ static void summary(fuzz_t *z) {
   fmt_uint(&f, z->decoded_ok);
   z->write(f.buf);
   fmt_reset(&f);
+  fmt_str(&f, "fuzz guard coverage: ticks driving ");
+  fmt_uint(&f, z->guard_ticks);
+  fmt_str(&f, " (with a side ");
+  fmt_uint(&f, z->guard_steering);
+  fmt_str(&f, "); observations accepted ");
+  fmt_uint(&f, z->guard_observed);
+  fmt_str(&f, ", refused ");
+  fmt_uint(&f, z->guard_refused);
+  fmt_str(&f, "; discs at most ");
+  fmt_int(&f, z->guard_discs_most);
+  z->write(f.buf);
+  fmt_reset(&f);
   fmt_str(&f, "fuzz: ");
   fmt_uint(&f, z->iteration);
   fmt_str(&f, " iterations, ");
@@ -499,7 +733,7 @@ static void summary(fuzz_t *z) {
   z->write(f.buf);
 }
 
-static fuzz_t fuzz; /* ~1 KB, and the sm inside must outlive every call */
+static fuzz_t fuzz; /* ~2.5 KB, and the sm inside must outlive every call */
 
 int fuzz_run(uint64_t iterations, void (*write)(const char *line)) {
   fuzz_t *z = &fuzz;
@@ -508,16 +742,27 @@ int fuzz_run(uint64_t iterations, void (*write)(const char *line)) {
   z->write = write;
   /* Start near the uint32 wrap so the timeouts are checked across it. */
   z->now_ms = 0xFFFFFFFFu - 60000u;
+  z->planner_now_ms = 0xFFFFFFFFu - 60000u;
+  planner_config_t guard_cfg;
+  planner_config_default(&guard_cfg);
+  guard_cfg.mode = PLANNER_MODE_GUARD;
   sm_init(&z->sm, NULL, NULL);
   planner_init(&z->planner, NULL);
+  planner_init(&z->guard, &guard_cfg);
   for (z->iteration = 0; z->iteration < iterations; z->iteration++) {
+    if (z->iteration == iterations / 2) {
+      /* The second half flies the guard mode the app boots in. */
+      sm_init(&z->sm, NULL, &guard_cfg);
+    }
     uint32_t r = rnd_below(z, 100);
-    if (r < 35) {
+    if (r < 30) {
       packet_iteration(z);
-    } else if (r < 85) {
+    } else if (r < 72) {
       step_iteration(z);
-    } else {
+    } else if (r < 82) {
       planner_iteration(z);
+    } else {
+      mode_iteration(z);
     }
   }
   summary(z);

@@ -1,10 +1,12 @@
 /*
  * Host-only fuzz run of the core under the sanitizers: random and mutated
  * packets through every nav_decode_* and sm_handle_packet, interleaved with
- * sm_step at advancing (wrapping) times and poses that include NaN and inf,
- * and planner calls with random floats. It checks the headers' contracts
- * (status codes, no output written on error, outputs finite and in range);
- * the sanitizers catch the rest.
+ * sm_step at advancing (wrapping) times and poses that include NaN and inf
+ * (the state machine's planner in the paper mode, then in the guard mode),
+ * and planner calls of both modes with random and hostile values and times.
+ * It checks the headers' contracts (status codes, no output written and no
+ * state changed on error, outputs finite and in range, the guard's memory
+ * bounded); the sanitizers catch the rest.
  */
 #ifndef NANONAV_FUZZ_H
 #define NANONAV_FUZZ_H
