@@ -695,7 +695,8 @@ static int guard_tick(planner_t *p, uint32_t now_ms, float x, float y,
   v_d = fminf(cfg->v_max, dist) * fmaxf(0.0f, cosf(error / RAD_TO_DEG));
   v_d = fminf(v_d, cfg->k_stop * run);
   yaw_rate = clampf(error / cfg->dt, -cfg->yaw_rate_max, cfg->yaw_rate_max);
-  psi_r = target_bearing(p, x, y, yaw_deg);
+  /* The same angle as target_bearing's, without its rotation and atan2f. */
+  psi_r = wrap_deg(goal - yaw_deg);
   psi_rep = wrap_deg(heading - goal);
   p->last_psi_r = psi_r;
   p->risk = clampf((GUARD_RISK_FAR_M - nearest) / (GUARD_RISK_FAR_M - GUARD_RISK_NEAR_M),
