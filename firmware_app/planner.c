@@ -420,11 +420,14 @@ static void place(const planner_config_t *cfg, int cls, float xm, float ym,
   const bool cut_vertical = ym <= GUARD_EDGE_PX || yM >= img_h - GUARD_EDGE_PX;
   const float range_w = f * width / bw;
   const float range_h = f * cfg->class_height[cls] / bh;
+  /* The height first: a box's width changes with the obstacle's rotation
+   * (a large seen end-on is half as wide) and when two obstacles side by
+   * side make one box; its height does neither. */
   float range;
-  if (!cut_left && !cut_right) {
-    range = range_w;
-  } else if (!cut_vertical) {
+  if (!cut_vertical) {
     range = range_h;
+  } else if (!cut_left && !cut_right) {
+    range = range_w;
   } else {
     range = fminf(range_w, range_h); /* both cut: both overestimate */
   }
@@ -513,6 +516,16 @@ static void guard_observe_box(planner_t *p, int cls, float xm, float ym, float x
   d->active = 1;
   d->misses = 0;
   d->cls = (uint8_t)keep;
+  /* One obstacle placed twice (its range misjudged at first): a disc whose
+   * centre lies inside this one's radius is the same obstacle; it goes. */
+  for (int i = 0; i < PLANNER_MEMORY_SLOTS; i++) {
+    planner_disc_t *o = &g->discs[i];
+    if (o != d && o->active &&
+        sqrtf((o->x - d->x) * (o->x - d->x) + (o->y - d->y) * (o->y - d->y)) <
+            fmaxf(d->radius, o->radius)) {
+      o->active = 0;
+    }
+  }
 }
 
 int planner_observe(planner_t *p, int cls, float xm, float ym, float xM,

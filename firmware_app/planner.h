@@ -20,10 +20,12 @@
  * PLANNER_MODE_GUARD places each detected obstacle in the world and steers
  * round the remembered ones by geometry. Its choices:
  *
- *  [guard] range from the box: focal_px x the class's known width / box width
- *          in px; from the height instead when the box touches the image's
- *          left or right edge, and the smaller of the two when it touches
- *          both a side and the top or bottom. A box cut by one side edge is
+ *  [guard] range from the box: focal_px x the class's known height / box
+ *          height in px (a box's width changes with the obstacle's rotation
+ *          and when two obstacles make one box; its height does not); from
+ *          the width instead when the box touches the image's top or bottom,
+ *          and the smaller of the two when it touches both the top or bottom
+ *          and a side. A box cut by one side edge is
  *          centred from its visible edge and the class's angular half-width.
  *  [guard] the obstacle is a disc: centre range + depth/2 along the box's
  *          bearing, radius half the footprint's diagonal, placed from the
@@ -35,7 +37,9 @@
  *          takes a free slot or the one seen least recently. A disc keeps the
  *          widest class it was seen as (a detector calls a wide obstacle seen
  *          up close, cut by the image edge, a narrower class), and a box that
- *          refines it is placed as that class. A disc is
+ *          refines it is placed as that class. A disc whose centre falls
+ *          inside the radius of the one just refined or added is the same
+ *          obstacle placed twice, and is dropped. A disc is
  *          forgotten memory_ms after it was last seen, or after
  *          forget_frames frames with no obstacle at all while it stood well
  *          inside the view (a false alarm); a frame reports only its best box,
