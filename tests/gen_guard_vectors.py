@@ -375,7 +375,7 @@ def head_on_far(seed: int) -> Scenario:
         [(4.5, 0.0)],
         t0=0xFFFFFFFF - 2500,
         seed=seed,
-        must=("range_from_width", "side_chosen_right", "side_released", "final_reached"),
+        must=("range_from_height", "side_chosen_right", "side_released", "final_reached"),
     )
     sc.fly(70, [Obstacle(2.5, 0.1)], (0.0, 0.0, 0.0), noise_px=1.0)
     return sc
@@ -418,6 +418,29 @@ def cut_by_edge(side: int, seed: int) -> Scenario:
     for _ in range(4):
         look(sc, [ob], (0.0, 0.0, 0.0), 0.5, lag_ms=60)
     sc.fly(16, [ob], (0.0, 0.0, 0.0), noise_px=0.5)
+    return sc
+
+
+def tall_column(seed: int) -> Scenario:
+    """A column close ahead is taller than the view: its range comes from
+    its width."""
+    sc = Scenario("tall_column", [(3.0, 0.0)], seed=seed, must=("range_from_width",))
+    column = Obstacle(1.2, -0.15, 3)
+    for _ in range(3):
+        look(sc, [column], (0.0, 0.0, 0.0), 0.5)
+    hold(sc, 0.0, 0.0, 0.0, 2)
+    return sc
+
+
+def placed_twice(seed: int) -> Scenario:
+    """A large box first ranged too far, then seen 0.5 m nearer: too far
+    apart to refine the first disc, the new one holds the first's centre
+    inside its radius, and the first is dropped."""
+    sc = Scenario("placed_twice", [(4.0, 0.0)], seed=seed, must=("duplicate_dropped",))
+    look(sc, [Obstacle(1.9, 0.1, 2)], (0.0, 0.0, 0.0))
+    look(sc, [Obstacle(1.9, 0.1, 2)], (0.0, 0.0, 0.0))
+    look(sc, [Obstacle(1.39, 0.08, 2)], (0.0, 0.0, 0.0))
+    hold(sc, 0.0, 0.0, 0.0, 2)
     return sc
 
 
@@ -748,6 +771,8 @@ SCENARIOS = [
     (head_on_near, 3),
     (functools.partial(cut_by_edge, 1), 4),
     (functools.partial(cut_by_edge, -1), 5),
+    (tall_column, 23),
+    (placed_twice, 24),
     (functools.partial(box_fills_view, 2), 6),
     (functools.partial(box_fills_view, 3), 7),
     (latency, 8),

@@ -366,12 +366,13 @@ class GuardPlanner:
         cut_vertical = ym <= EDGE_PX or yM >= img_h - EDGE_PX
         range_w = f * width / bw
         range_h = f * cfg.class_height[cls] / bh
-        if not cut_left and not cut_right:
-            rng = range_w
-            self.covers.add("range_from_width")
-        elif not cut_vertical:
+        # The height first: a box's width changes with the obstacle's turn.
+        if not cut_vertical:
             rng = range_h
             self.covers.add("range_from_height")
+        elif not cut_left and not cut_right:
+            rng = range_w
+            self.covers.add("range_from_width")
         else:
             rng = min(range_w, range_h)
             self.covers.add("range_smaller_of_both")
@@ -439,6 +440,14 @@ class GuardPlanner:
         d.active = True
         d.misses = 0
         d.cls = keep
+        # A disc whose centre lies inside this one's radius (or it inside
+        # that one's) is the same obstacle placed twice: it goes.
+        for o in self.discs:
+            if o is not d and o.active:
+                apart = math.hypot(o.x - d.x, o.y - d.y)
+                if self.margins.lt(apart, max(d.radius, o.radius), "same obstacle twice"):
+                    o.active = False
+                    self.covers.add("duplicate_dropped")
 
     # ---- the control tick ----------------------------------------------------------
 

@@ -46,6 +46,7 @@ BEHAVIOURS = {
     "another_disc",
     "refined",
     "kept_widest_class",
+    "duplicate_dropped",
     "replaced_least_recent",
     "expired",
     "miss_in_view",
