@@ -637,7 +637,12 @@ def _cmd_fly(args: argparse.Namespace) -> int:
         waypoints = parse_waypoints(args.waypoints, args.area)
         waypoint_chunks(1, waypoints)  # a plan the protocol cannot carry fails here
         specs = [
-            DroneSpec(*parse_host_port(d), radio=check_radio_uri(r), bayer=args.bayer)
+            DroneSpec(
+                *parse_host_port(d),
+                radio=check_radio_uri(r),
+                bayer=args.bayer,
+                planner=args.planner,
+            )
             for d, r in zip(decks, radios, strict=True)
         ]
     except ValueError as exc:
@@ -973,6 +978,14 @@ def build_parser() -> argparse.ArgumentParser:
         default=DEFAULT_DECK_TIMEOUT_S,
         help="seconds for each deck's frames to come and detections to go out before the "
         f"flight is given up; no drone takes off blind ({DEFAULT_DECK_TIMEOUT_S:g})",
+    )
+    fly.add_argument(
+        "--planner",
+        choices=["guard", "paper"],
+        default=DEFAULT_PLANNER,
+        help=f"the planner mode the drones fly, their nanonav.mode param ({DEFAULT_PLANNER}, "
+        "the app's default): it picks which box of a frame goes up, each obstacle in turn "
+        "for the guard, the highest score (the paper's Algorithm 1) for the paper's",
     )
     fly.add_argument("--bayer", action="store_true", help="the camera is the colour module")
     fly.add_argument("--runs", type=Path, default=Path("runs"), help="where run folders go (runs)")

@@ -40,6 +40,9 @@ def test_no_command_prints_help(capsys):
         (["fly", "--deck", "host:99999", "--model", "x.onnx"], "HOST:PORT"),
         (["fly", "--model", "does-not-exist.onnx"], "not found"),
         (["demo", "--scenario", "no-such-scenario"], "no-such-scenario"),
+        (["demo", "--margin-px", "30"], "the paper planner's"),
+        (["demo", "--planner", "guard", "--margin-px", "30"], "the paper planner's"),
+        (["experiment", "paper", "--planner", "guard", "--margin-px", "30"], "paper planner's"),
     ],
 )
 def test_bad_input_is_a_clear_error(argv, message, capsys):
@@ -50,7 +53,8 @@ def test_bad_input_is_a_clear_error(argv, message, capsys):
 @pytest.mark.parametrize("value", ["-1", "1e9", "nan", "wide"])
 @pytest.mark.parametrize("command", ["demo", "sim", "experiment"])
 def test_a_bad_margin_is_refused_before_anything_runs(command, value, capsys):
-    argv = [command, "--margin-px", value] + (["paper"] if command == "experiment" else [])
+    argv = [command, "--planner", "paper", "--margin-px", value]
+    argv += ["paper"] if command == "experiment" else []
     with pytest.raises(SystemExit) as exc:
         main(argv)
     assert exc.value.code == 2

@@ -179,31 +179,43 @@ async def hover(backend: FilBackend, pilot: Pilot) -> float:
     return took
 
 
+@dataclasses.dataclass
+class StateTrace:
+    """What the downlink brought while a test waited for a STATE."""
+
+    seen: list[str]  # each (state, flags) change, with its time
+    packets: int
+    silence_s: float  # the longest time without any downlink packet
+
+    def __str__(self) -> str:
+        return (
+            f"states seen {self.seen}, {self.packets} downlink packets, "
+            f"longest downlink silence {self.silence_s:.2f} s"
+        )
+
+
 async def watch_states(
     pilot: Pilot, predicate: Callable[[StateMsg], bool], timeout: float
-) -> tuple[StateMsg | None, str]:
+) -> tuple[StateMsg | None, StateTrace]:
     """The first STATE that satisfies predicate (None after timeout), and what
-    the downlink brought meanwhile: each state change and the longest silence,
-    for a failure message that says whether the drone or the link was late."""
+    the downlink brought meanwhile, for a failure message that says whether
+    the drone or the link was late."""
     t0 = time.monotonic()
     packets0 = pilot.drone.status.packets
-    last_packets, last_change, worst_silence = packets0, t0, 0.0
-    seen: list[str] = []
+    last_packets, last_change = packets0, t0
+    trace = StateTrace([], 0, 0.0)
     previous: tuple[int, int] | None = None
     while True:
         now = time.monotonic()
         status = pilot.drone.status
         if status.packets != last_packets:
             last_packets, last_change = status.packets, now
-        worst_silence = max(worst_silence, now - last_change)
+        trace.silence_s = max(trace.silence_s, now - last_change)
+        trace.packets = last_packets - packets0
         s = status.state
         if s is not None and (s.state, s.flags) != previous:
             previous = (s.state, s.flags)
-            seen.append(f"{now - t0:.2f}s {State(s.state).name} flags {s.flags:#x}")
-        trace = (
-            f"states seen {seen}, {last_packets - packets0} downlink packets, "
-            f"longest downlink silence {worst_silence:.2f} s"
-        )
+            trace.seen.append(f"{now - t0:.2f}s {State(s.state).name} flags {s.flags:#x}")
         if s is not None and predicate(s):
             return s, trace
         if now - t0 > timeout:
@@ -229,34 +241,48 @@ async def test_takeoff_reaches_the_commanded_height_within_3_s_and_hovers(tmp_pa
         assert pilot.state is not None and StateFlag.AIRBORNE in StateFlag(pilot.state.flags)
 
 
+#: A downlink silent this long while STATE comes every 250 ms means the host
+#: did not run the firmware or the bridge (CPU starvation), not a slow drone.
+HOST_STALL_S = 1.0
+
+
 async def test_the_drone_holds_within_half_a_second_of_losing_the_deck_stream(tmp_path):
-    async with fil_drone(tmp_path) as (_runtime, backend, pilot):
-        await hover(backend, pilot)
-        await pilot.upload([(4.0, 0.0)])
-        assert await pilot.command(CommandKind.START) == CommandResult.ACCEPTED
-        await asyncio.sleep(1.5)  # flying towards B
-        speed = math.hypot(*backend.bridge.snapshot().velocity[:2])
-        assert speed > 0.2, "the planner was not flying"
-        pilot.stop_perceiving()  # the deck stream is gone: no more detections
-        lost = time.monotonic()
-        s, trace = await watch_states(
-            pilot, lambda s: bool(s.flags & StateFlag.PERCEPTION_HOLD), 2.5
-        )
-        assert s is not None, (
-            f"no PERCEPTION_HOLD within 2.5 s of the last detection; {trace}; "
-            f"bridge {backend.bridge.stats()}; console tail {list(backend.process.lines)[-8:]}"
-        )
-        held_after = time.monotonic() - lost
-        before = backend.bridge.snapshot().truth
-        held = await sample_truth(backend, 2.0)
-        drift = max(math.dist((before.x, before.y), (h.truth.x, h.truth.y)) for h in held)
-        fil_log(
-            f"deck lost at {speed:.2f} m/s: hold after {held_after:.2f} s, then at most "
-            f"{drift:.2f} m from there in 2 s"
-        )
-        assert s.state == State.READY
-        assert held_after <= 0.5 + 0.15  # the 0.5 s timeout, a tick and the radio
-        assert drift < 0.5  # braking from ~1 m/s, then holding
+    # One retry, on a fresh cf2, only for an attempt during which the host
+    # demonstrably stalled (the downlink went silent); its figures are printed.
+    for attempt in range(2):
+        async with fil_drone(tmp_path / f"attempt{attempt}") as (_runtime, backend, pilot):
+            await hover(backend, pilot)
+            await pilot.upload([(4.0, 0.0)])
+            assert await pilot.command(CommandKind.START) == CommandResult.ACCEPTED
+            await asyncio.sleep(1.5)  # flying towards B
+            speed = math.hypot(*backend.bridge.snapshot().velocity[:2])
+            assert speed > 0.2, "the planner was not flying"
+            pilot.stop_perceiving()  # the deck stream is gone: no more detections
+            lost = time.monotonic()
+            s, trace = await watch_states(
+                pilot, lambda s: bool(s.flags & StateFlag.PERCEPTION_HOLD), 2.5
+            )
+            held_after = time.monotonic() - lost
+            stalled = trace.silence_s > HOST_STALL_S
+            report = (
+                f"{trace}; bridge {backend.bridge.stats()}; "
+                f"console tail {list(backend.process.lines)[-8:]}"
+            )
+            if stalled and attempt == 0:
+                fil_log(f"attempt {attempt} void, the host stalled: {report}")
+                continue
+            assert s is not None, f"no PERCEPTION_HOLD within 2.5 s of the last detection; {report}"
+            before = backend.bridge.snapshot().truth
+            held = await sample_truth(backend, 2.0)
+            drift = max(math.dist((before.x, before.y), (h.truth.x, h.truth.y)) for h in held)
+            fil_log(
+                f"deck lost at {speed:.2f} m/s: hold after {held_after:.2f} s, then at most "
+                f"{drift:.2f} m from there in 2 s (attempt {attempt})"
+            )
+            assert s.state == State.READY
+            assert held_after <= 0.5 + 0.15, report  # the 0.5 s timeout, a tick and the radio
+            assert drift < 0.5  # braking from ~1 m/s, then holding
+            return
 
 
 async def test_emergency_stops_the_motors_while_a_crtp_setpoint_stream_runs(tmp_path):
