@@ -429,10 +429,10 @@ def _cmd_experiment(args: argparse.Namespace) -> int:
     try:
         detector = _detector(args.detector)
         planner = _planner_overrides(args, PlannerConfig.default().margin_px)
+        errors = OracleErrors(box_noise_px=args.oracle_noise, miss_rate=args.oracle_miss)
     except (OSError, ValueError, DetectorError) as exc:
         print(f"nanonav experiment: {exc}")
         return 2
-    errors = OracleErrors(box_noise_px=args.oracle_noise, miss_rate=args.oracle_miss)
     planner.pop("k_vel")  # the experiment sweeps it
     base = RunConfig(
         scenario=paper_scenario(),

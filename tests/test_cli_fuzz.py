@@ -22,7 +22,7 @@ from ocu.cli import main
 
 pytestmark = pytest.mark.unit
 
-EXAMPLES = 300
+EXAMPLES = int(__import__("os").environ.get("CLI_FUZZ_EXAMPLES", "300"))
 
 
 class Accepted(Exception):
@@ -103,6 +103,7 @@ _WAYPOINTS = st.one_of(
 )
 _FORMATS = st.one_of(st.sampled_from(["raw", "jpeg"]), _TEXT)
 _FLAG = st.just(None)
+_PLANNERS = st.one_of(st.sampled_from(["guard", "paper"]), _TEXT)
 
 COMMANDS: dict[str, dict[str, st.SearchStrategy[Any]]] = {
     "fly": {
@@ -116,6 +117,7 @@ COMMANDS: dict[str, dict[str, st.SearchStrategy[Any]]] = {
         "--area": _NUMBERS,
         "--runs": _PATHS,
         "--bayer": _FLAG,
+        "--planner": _PLANNERS,
     },
     "record": {
         "": _PATHS,  # the positional OUT_DIR
@@ -136,6 +138,7 @@ COMMANDS: dict[str, dict[str, st.SearchStrategy[Any]]] = {
         "--scenario": st.one_of(st.sampled_from(["slalom", "paper"]), _PATHS),
         "--detector": st.one_of(st.sampled_from(["model", "oracle"]), _PATHS),
         "--margin-px": _NUMBERS,
+        "--planner": _PLANNERS,
         "--format": _FORMATS,
         "--k-vel": _NUMBERS,
         "--seed": _INTS,
@@ -151,6 +154,7 @@ COMMANDS: dict[str, dict[str, st.SearchStrategy[Any]]] = {
         "--radio-port": _INTS,
         "--k-vel": _NUMBERS,
         "--margin-px": _NUMBERS,
+        "--planner": _PLANNERS,
         "--loss": _NUMBERS,
         "--latency-ms": _NUMBERS,
         "--seed": _INTS,
@@ -164,6 +168,7 @@ COMMANDS: dict[str, dict[str, st.SearchStrategy[Any]]] = {
         "--format": _FORMATS,
         "--detector": st.one_of(st.sampled_from(["model", "oracle"]), _PATHS),
         "--margin-px": _NUMBERS,
+        "--planner": _PLANNERS,
         "--oracle-noise": _NUMBERS,
         "--oracle-miss": _NUMBERS,
         "--seed": _INTS,

@@ -238,8 +238,8 @@ def test_app_builds_against_the_stock_firmware_without_warnings(tmp_path: Path) 
     assert result.warnings == [], "\n".join(result.warnings)
     assert "Flash" in result.size_report and "RAM" in result.size_report
     sizes = result.app_sizes
-    # The app: the core's budget (6 KiB, tests/test_firmware_build.py) plus app_main's glue.
-    assert 4000 < sizes["text"] < 12_000, sizes
+    # The app: the core's budget (12 KiB, tests/test_firmware_build.py) plus app_main's glue.
+    assert 4000 < sizes["text"] < 18_000, sizes
     assert 0 < sizes["data"] + sizes["bss"] < 2048, sizes
 
 

@@ -73,3 +73,9 @@ def test_invalid_errors_are_refused():
         OracleErrors(miss_rate=1.5)
     with pytest.raises(ValueError):
         OracleErrors(score_range=(0.9, 0.5))
+
+
+@pytest.mark.parametrize("noise", [float("nan"), float("inf"), -1.0])
+def test_a_jitter_that_is_not_a_finite_non_negative_number_is_refused(noise):
+    with pytest.raises(ValueError, match="box_noise_px"):
+        OracleErrors(box_noise_px=noise)

@@ -34,8 +34,8 @@ class OracleErrors:
     score_range: tuple[float, float] = (0.8, 0.99)  # scores drawn uniformly in it
 
     def __post_init__(self) -> None:
-        if self.box_noise_px < 0:
-            raise ValueError("box_noise_px must be >= 0")
+        if not 0 <= self.box_noise_px < float("inf"):  # NaN fails too
+            raise ValueError("box_noise_px must be finite and >= 0")
         for name in ("miss_rate", "false_positive_rate"):
             if not 0.0 <= getattr(self, name) <= 1.0:
                 raise ValueError(f"{name} must be in [0, 1]")
