@@ -14,6 +14,7 @@ from pathlib import Path
 from typing import TYPE_CHECKING, Any, TypeVar
 
 from ocu import __version__
+from ocu.mission import note_operator_stop
 
 if TYPE_CHECKING:
     from ocu.sim.bench import BenchConfig, FlightRecord
@@ -77,6 +78,7 @@ async def _stoppable(coro: Coroutine[Any, Any, T]) -> T:
             return
         stopped.append(signum)
         log.warning("%s: stopping", stop_reason(signum))
+        note_operator_stop(stop_reason(signum))
         # The message travels with the CancelledError: a mission aborted by it
         # says "operator stop (...)" instead of "CancelledError".
         task.cancel(stop_reason(signum))

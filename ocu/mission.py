@@ -59,6 +59,19 @@ class MissionError(RuntimeError):
     """The mission cannot go on (a refusal, a timeout, a lost link)."""
 
 
+#: Why the process is being stopped, as the CLI's signal handler noted it: a
+#: cancellation can lose its message on the way (asyncio.wait_for in Python
+#: 3.11 re-raises a CancelledError of its own), and the abort must still say
+#: what stopped the mission.
+_stop_reason: str | None = None
+
+
+def note_operator_stop(reason: str) -> None:
+    """Records the reason of the stop that is about to cancel the missions."""
+    global _stop_reason
+    _stop_reason = reason
+
+
 @dataclass(frozen=True)
 class MissionTimeouts:
     """Seconds each phase may take before the mission aborts and lands."""
@@ -431,10 +444,10 @@ class Mission:
             )
             result.completed = True
         except BaseException as exc:  # Ctrl-C (CancelledError) included: land first
-            result.aborted = str(exc) or type(exc).__name__
             # A cancellation is the operator's stop (Ctrl-C, SIGTERM: its
             # message says which), not a fault of the drone or the OCU.
             stopped = isinstance(exc, asyncio.CancelledError)
+            result.aborted = str(exc) or (stopped and _stop_reason) or type(exc).__name__
             log.log(
                 logging.WARNING if stopped else logging.ERROR,
                 "drone %d: mission aborted: %s; landing",

@@ -92,6 +92,28 @@ async def test_cancelling_the_mission_lands_the_drone(caplog):
     assert aborted[0].levelname == "WARNING"
 
 
+async def test_a_cancellation_that_lost_its_message_still_says_the_operator_stopped(
+    caplog, monkeypatch
+):
+    import ocu.mission
+
+    monkeypatch.setattr(ocu.mission, "_stop_reason", None)
+    async with drone_and_ocu() as (app, link, _):
+        perception = asyncio.get_running_loop().create_task(perceive_nothing(link))
+        mission = Mission(link, [(5.0, 0.0)], timeouts=FAST)
+        task = asyncio.get_running_loop().create_task(mission.run())
+        while app.sm.state != State.READY:
+            await asyncio.sleep(0.02)
+        ocu.mission.note_operator_stop("operator stop (SIGTERM)")
+        task.cancel()  # no message: as asyncio.wait_for can re-raise it
+        with pytest.raises(asyncio.CancelledError):
+            await task
+        perception.cancel()
+        assert app.sm.state == State.GROUND
+    aborted = [r for r in caplog.records if "mission aborted" in r.getMessage()]
+    assert aborted and "operator stop (SIGTERM)" in aborted[0].getMessage()
+
+
 async def test_a_refused_plan_aborts_on_the_ground():
     async with drone_and_ocu() as (app, link, _):
         mission = Mission(link, [(float(i), 0.0) for i in range(20)], timeouts=FAST)
