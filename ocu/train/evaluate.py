@@ -19,7 +19,15 @@ Metrics (spec/detector.md, the paper's Sec. III-C):
   plot ``window_map.png`` of the per-window values.
 
 Each metric is computed on the RAW frames and on JPEG-degraded ones (encoded
-at the deck's quality and decoded as the OCU decodes a JPEG stream).
+at the deck's quality and decoded as the OCU decodes a JPEG stream). Frames
+stored as JPEG files already went through an encoder: the JPEG column scores
+them as stored, never encoded twice, and a set of JPEG files alone has no RAW
+frames, so its RAW column is the stored frames too (the report says so).
+
+Images are found as a standard COCO folder has them, ``file_name`` relative to
+the JSON's folder, or to ``--image-root``; the project's own folders name
+their image folder in ``info.image_root`` (`ocu.sim.dataset`, `ocu.train.record`).
+
 COCO scoring is pycocotools (or faster-coco-eval, same API, if pycocotools
 is missing); ``loadRes`` raises on an empty list, so that case is scored 0.
 """
@@ -42,20 +50,24 @@ from typing import Any
 import cv2
 import numpy as np
 
+import ocu
 from ocu.detector import DEFAULT_NMS_IOU, nms
 
 __all__ = [
     "CocoScores",
+    "MissingImageError",
     "cli",
     "coco_map",
     "detect_all",
     "evaluate_folder",
     "get_args_parser",
+    "image_paths",
     "jpeg_degrade",
     "main",
     "merge_classes",
     "plot_window_map",
     "recall_at_threshold",
+    "stored_as_jpeg",
     "window_map",
 ]
 
@@ -64,6 +76,15 @@ DEFAULT_JPEG_QUALITY = 80
 #: The paper's window: 10 consecutive frames.
 DEFAULT_WINDOW = 10
 GENERIC_CATEGORY = {"id": 1, "name": "obstacle", "supercategory": "obstacle"}
+#: The shipped model, found from the package so that ``nanonav eval`` works
+#: from any working directory.
+DEFAULT_MODEL = Path(ocu.__file__).resolve().parent / "models" / "detector.onnx"
+#: Every JPEG file starts with an SOI marker and the next marker's 0xFF.
+_JPEG_MAGIC = b"\xff\xd8\xff"
+
+
+class MissingImageError(FileNotFoundError):
+    """An image the annotations name is not on disk."""
 
 
 def _coco_api() -> tuple[Any, Any]:
@@ -299,21 +320,58 @@ def jpeg_degrade(gray: np.ndarray, quality: int = DEFAULT_JPEG_QUALITY) -> np.nd
     return cv2.imdecode(buf, cv2.IMREAD_GRAYSCALE)
 
 
+def image_paths(ann: Path, gt: dict[str, Any], image_root: str | Path | None = None) -> list[Path]:
+    """The file of each of ``gt``'s images, in order. ``file_name`` is relative
+    to ``image_root`` if given, else to ``info.image_root`` under the JSON's
+    folder (the project's folders), else to the JSON's folder (standard COCO;
+    ``images/`` below it is tried too, where the project's folders kept their
+    images before they named the folder). Raises MissingImageError naming the
+    first image that is not there."""
+    info_root = gt.get("info", {}).get("image_root")
+    if image_root is not None:
+        roots = [Path(image_root)]
+    elif info_root is not None:
+        roots = [ann.parent / info_root]
+    else:
+        roots = [ann.parent, ann.parent / "images"]
+    paths = []
+    for img in gt["images"]:
+        candidates = [r / img["file_name"] for r in roots]
+        found = next((c for c in candidates if c.is_file()), None)
+        if found is None:
+            raise MissingImageError(
+                f"image {candidates[0]} (file_name {img['file_name']!r} of {ann.name}): "
+                "no such file"
+            )
+        paths.append(found)
+    return paths
+
+
+def stored_as_jpeg(path: Path) -> bool:
+    """Whether the file holds a JPEG, whatever its name says."""
+    with open(path, "rb") as f:
+        return f.read(len(_JPEG_MAGIC)) == _JPEG_MAGIC
+
+
 def detect_all(
     detect: Callable[[np.ndarray], Sequence[Any]],
     gt: dict[str, Any],
-    image_root: Path,
+    paths: Sequence[Path],
     degrade: Callable[[np.ndarray], np.ndarray] | None = None,
+    skip_degrade: Sequence[bool] | None = None,
 ) -> tuple[list[dict[str, Any]], float]:
-    """COCO result dicts of ``detect`` (a ``Detector.detect``) on every image,
-    and the mean seconds per ``detect`` call."""
+    """COCO result dicts of ``detect`` (a ``Detector.detect``) on every image
+    (``paths``: its file, from ``image_paths``), and the mean seconds per
+    ``detect`` call. ``degrade`` applies to every frame but those flagged in
+    ``skip_degrade``."""
     from ocu.train.data import load_gray
 
     out: list[dict[str, Any]] = []
     spent = 0.0
-    for img in gt["images"]:
-        gray = load_gray(image_root / img["file_name"])
-        if degrade is not None:
+    skip = skip_degrade if skip_degrade is not None else [False] * len(paths)
+    for img, path, as_stored in zip(gt["images"], paths, skip, strict=True):
+        gray = load_gray(path)
+        if degrade is not None and not as_stored:
             gray = degrade(gray)
         t0 = time.perf_counter()
         boxes = detect(gray)
@@ -356,15 +414,20 @@ def evaluate_folder(
     jpeg_quality: int = DEFAULT_JPEG_QUALITY,
     window: int = DEFAULT_WINDOW,
     out_dir: str | Path | None = None,
+    image_root: str | Path | None = None,
 ) -> dict[str, Any]:
     """Every metric on RAW and JPEG frames of a COCO folder, for an ONNX model
-    (served by ``OnnxDetector``, as on the OCU)."""
+    (served by ``OnnxDetector``, as on the OCU). ``image_root``: the folder
+    the images' ``file_name`` is relative to (see ``image_paths``)."""
     from ocu.detector import OnnxDetector
     from ocu.train.data import annotations_path
 
     ann = annotations_path(data)
     gt = json.loads(ann.read_text())
-    root = ann.parent / gt.get("info", {}).get("image_root", "images")
+    # Every image is looked for before the model loads: a missing one is
+    # reported at once, not after minutes of detection.
+    paths = image_paths(ann, gt, image_root)
+    as_jpeg = [stored_as_jpeg(p) for p in paths]
     det = OnnxDetector(model)
     report: dict[str, Any] = {
         "model": Path(model).name,
@@ -372,10 +435,19 @@ def evaluate_folder(
         "images": len(gt["images"]),
         "annotations": len(gt["annotations"]),
         "jpeg_quality": jpeg_quality,
+        # Frames stored as JPEG: the JPEG column scores them as stored.
+        "stored_as_jpeg": sum(as_jpeg),
         "window": window,
     }
+    all_jpeg = bool(paths) and all(as_jpeg)
+    runs: dict[str, tuple[list[dict[str, Any]], float]] = {}
     for mode, degrade in (("raw", None), ("jpeg", lambda g: jpeg_degrade(g, jpeg_quality))):
-        dets, s_per_frame = detect_all(det.detect, gt, root, degrade)
+        if mode == "jpeg" and all_jpeg:
+            # Nothing to encode: the JPEG column's frames are the RAW column's.
+            runs[mode] = runs["raw"]
+        else:
+            runs[mode] = detect_all(det.detect, gt, paths, degrade, as_jpeg)
+        dets, s_per_frame = runs[mode]
         scores = _scores(gt, dets, window)
         per_window = scores.pop("_per_window")
         scores["detect_ms_per_frame"] = s_per_frame * 1000
@@ -395,6 +467,17 @@ def _pct(v: float) -> str:
 
 def format_report(r: dict[str, Any]) -> str:
     lines = [f"{r['model']} on {r['data']}: {r['images']} images, {r['annotations']} boxes"]
+    n_jpeg = r.get("stored_as_jpeg", 0)
+    if n_jpeg and n_jpeg == r["images"]:
+        lines.append(
+            "  frames stored as JPEG files: jpeg is the frames as stored, not encoded again; "
+            "no RAW frames, so raw is the same frames"
+        )
+    elif n_jpeg:
+        lines.append(
+            f"  {n_jpeg} of {r['images']} frames stored as JPEG files: jpeg scores them as "
+            f"stored, the others encoded at quality {r['jpeg_quality']}"
+        )
     for mode in ("raw", "jpeg"):
         s = r[mode]
         g = s["generic"]
@@ -417,7 +500,18 @@ def get_args_parser(add_help: bool = True) -> argparse.ArgumentParser:
         description="COCO mAP of the detector on a COCO folder", add_help=add_help
     )
     p.add_argument("data", help="COCO folder (or its annotations.json)")
-    p.add_argument("--model", default="ocu/models/detector.onnx")
+    p.add_argument(
+        "--image-root",
+        default=None,
+        help="folder the images' file_name is relative to (default: the JSON's folder, "
+        "or its info.image_root)",
+    )
+    p.add_argument(
+        "--model",
+        type=Path,
+        default=DEFAULT_MODEL,
+        help="the detector, an ONNX file (default: the shipped ocu/models/detector.onnx)",
+    )
     p.add_argument("--jpeg-quality", type=int, default=DEFAULT_JPEG_QUALITY)
     p.add_argument("--window", type=int, default=DEFAULT_WINDOW)
     p.add_argument("--out-dir", default=None, help="write metrics.json, detections, plots here")
@@ -432,7 +526,21 @@ def main(args: argparse.Namespace) -> int:
         if not path.is_file():
             print(f"nanonav eval: {what} {path}: no such file", file=sys.stderr)
             return 2
-    report = evaluate_folder(args.model, args.data, args.jpeg_quality, args.window, args.out_dir)
+    if args.image_root is not None and not Path(args.image_root).is_dir():
+        print(f"nanonav eval: --image-root {args.image_root}: no such folder", file=sys.stderr)
+        return 2
+    try:
+        report = evaluate_folder(
+            args.model,
+            args.data,
+            jpeg_quality=args.jpeg_quality,
+            window=args.window,
+            out_dir=args.out_dir,
+            image_root=args.image_root,
+        )
+    except MissingImageError as exc:
+        print(f"nanonav eval: {exc}", file=sys.stderr)
+        return 2
     print(format_report(report))
     if args.out_dir:
         (Path(args.out_dir) / "metrics.json").write_text(json.dumps(report, indent=1) + "\n")
