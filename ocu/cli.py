@@ -602,12 +602,27 @@ def _cmd_dataset(args: argparse.Namespace) -> int:
 
         print(record_flights(args.out, runs=args.flights))
         return 0
+    from ocu.sim.randomise import FAMILIES, Randomisation
+
+    families = args.randomise_family or list(FAMILIES)
+    unknown = sorted(set(families + args.hold_out) - set(FAMILIES))
+    if unknown:
+        print(f"nanonav dataset: unknown appearance families {unknown}; known: {list(FAMILIES)}")
+        return 2
+    families = [f for f in families if f not in args.hold_out]
+    if not args.no_randomise and not families:
+        print("nanonav dataset: --hold-out leaves no appearance family to draw")
+        return 2
+    # Randomisation is on unless asked off: the shipped look alone is what the
+    # detector overfitted to.
+    randomisation = None if args.no_randomise else Randomisation(families=tuple(families))
+    cfg = dataset.DatasetConfig(randomisation=randomisation)
     if args.splits:
-        paths = dataset.make_splits(args.out, args.n, args.seed, workers=args.workers)
+        paths = dataset.make_splits(args.out, args.n, args.seed, config=cfg, workers=args.workers)
         print("\n".join(f"{split}: {path}" for split, path in paths.items()))
     else:
         seed = dataset.split_seed(args.seed, args.split)
-        print(dataset.generate(args.out, args.n, seed, args.split, workers=args.workers))
+        print(dataset.generate(args.out, args.n, seed, args.split, cfg, workers=args.workers))
     return 0
 
 
@@ -897,6 +912,29 @@ def build_parser() -> argparse.ArgumentParser:
     ds.add_argument("--split", default="train", help="split name for one split (train)")
     ds.add_argument("--splits", action="store_true", help="write train/val/test 80/10/10")
     ds.add_argument("--workers", type=int, default=1, help="rendering processes (1)")
+    ds.add_argument(
+        "--no-randomise",
+        action="store_true",
+        help="no domain randomisation: the project's look only, the frames of the generator "
+        "before randomisation existed, byte for byte",
+    )
+    ds.add_argument(
+        "--randomise-family",
+        action="append",
+        default=[],
+        metavar="NAME",
+        help="draw only this appearance family (repeatable; default all of project, flat, "
+        "textured, dark): project = the renderer's own look, flat = flat-shaded boxes and "
+        "plain floors and walls, textured = noisy, taped or printed boxes and blotchy rooms, "
+        "dark = dim light, low exposure, strong read noise",
+    )
+    ds.add_argument(
+        "--hold-out",
+        action="append",
+        default=[],
+        metavar="NAME",
+        help="never draw this appearance family (repeatable), to evaluate on it later",
+    )
     ds.add_argument(
         "--flights",
         type=int,

@@ -56,6 +56,9 @@ from ocu.protocol import ObstacleClass
 from ocu.sim.world import BOX_EDGE, Box, Footprint, Lighting, Obstacle, Room, Scenario
 
 __all__ = [
+    "OBSTACLE_SURFACES",
+    "ROOM_SURFACES",
+    "Appearance",
     "Camera",
     "CameraConfig",
     "CameraPose",
@@ -158,6 +161,43 @@ class CameraConfig:
         """(3, 3), intrinsics in continuous pixel coordinates."""
         f = self.focal_px
         return np.array([[f, 0.0, self.cx], [0.0, f, self.cy], [0.0, 0.0, 1.0]])
+
+
+OBSTACLE_SURFACES = ("project", "flat", "noise", "seams", "tape", "patches")
+ROOM_SURFACES = ("project", "plain", "noise")
+
+
+@dataclass(frozen=True)
+class Appearance:
+    """Surface looks other than the project's, for domain randomisation of the data
+    set (`ocu.sim.randomise`). A Camera given none renders as it always has: the
+    flights, benchmarks and shipped-model tests never pass one.
+
+    obstacle: how obstacle faces are textured: "project" (cardboard, seams, tape,
+    labels), "flat" (one shade per box, nothing else), "noise" (cardboard noise, no
+    seams), "seams" (flat with seams between boxes), "tape" (flat with tape strips),
+    "patches" (noise with printed patches). floor, walls: "project" (the room's
+    material, wall fixtures), "plain" (a flat shade), "noise" (blotchy noise of
+    strength `room_noise`).
+    """
+
+    obstacle: str = "project"
+    floor: str = "project"
+    walls: str = "project"
+    obstacle_noise: float = 0.05  # relative amplitude of the "noise"/"patches" surfaces
+    room_noise: float = 0.15  # relative amplitude of the "noise" floor and walls
+
+    def __post_init__(self) -> None:
+        problems = []
+        if self.obstacle not in OBSTACLE_SURFACES:
+            problems.append(f"obstacle must be one of {OBSTACLE_SURFACES}, got {self.obstacle!r}")
+        for name in ("floor", "walls"):
+            if getattr(self, name) not in ROOM_SURFACES:
+                problems.append(f"{name} must be one of {ROOM_SURFACES}")
+        if not (0.0 <= self.obstacle_noise <= 0.5 and 0.0 <= self.room_noise <= 0.5):
+            problems.append("obstacle_noise and room_noise must be in [0, 0.5]")
+        if problems:
+            raise ValueError("bad Appearance: " + "; ".join(problems))
 
 
 @dataclass(frozen=True)
@@ -383,6 +423,42 @@ class _Textures:
                 _band(tile, y, y + lh * 0.3, x, x + lw, shade * 0.45)
         img[r0:r1, c0:c1] = tile
 
+    def styled_tile(
+        self,
+        img: np.ndarray,
+        r0: int,
+        r1: int,
+        c0: int,
+        c1: int,
+        shade: float,
+        ppm: float,
+        top: bool,
+        look: Appearance,
+    ) -> None:
+        """An obstacle box's face in one of the non-project looks (see Appearance)."""
+        rng = self.rng
+        h, w = r1 - r0, c1 - c0
+        if h < 2 or w < 2:
+            return
+        tile = np.full((h, w), shade, np.float32)
+        if look.obstacle in ("noise", "patches"):
+            amp = look.obstacle_noise
+            tile *= 1 + amp * _smooth(rng, h, w, rng.uniform(0.05, 0.2) * ppm)
+            tile *= 1 + 0.5 * amp * rng.standard_normal((h, w)).astype(np.float32)
+        if look.obstacle == "tape":
+            tape_w = rng.uniform(0.03, 0.07) * ppm
+            tone = float(np.clip(shade * rng.uniform(0.6, 1.5), 0.05, 1.0))
+            if rng.random() < 0.5:
+                _band(tile, 0, h, w / 2 - tape_w / 2, w / 2 + tape_w / 2, tone)
+            else:
+                _band(tile, h / 2 - tape_w / 2, h / 2 + tape_w / 2, 0, w, tone)
+        if look.obstacle == "patches":
+            for _ in range(int(rng.integers(1, 4))):
+                pw, ph = rng.uniform(0.05, 0.25) * w, rng.uniform(0.05, 0.25) * h
+                y, x = rng.uniform(0, h - ph), rng.uniform(0, w - pw)
+                _band(tile, y, y + ph, x, x + pw, float(rng.uniform(0.1, 0.95)))
+        img[r0:r1, c0:c1] = tile
+
     def wood(self, tw: int, th: int, shade: float, along_rows: bool = True) -> np.ndarray:
         img = np.full((th, tw), shade, np.float32)
         img *= 1 + 0.08 * _streaks(self.rng, th, tw, along_rows, cells=4)
@@ -459,8 +535,16 @@ class Camera:
     identical sequences of frames.
     """
 
-    def __init__(self, config: CameraConfig, scenario: Scenario, seed: int | None = None) -> None:
+    def __init__(
+        self,
+        config: CameraConfig,
+        scenario: Scenario,
+        seed: int | None = None,
+        appearance: Appearance | None = None,
+    ) -> None:
         self.config = cfg = config
+        # None: the project's look, exactly as before Appearance existed.
+        self.appearance = appearance
         self.scenario = scenario.validate()
         for o in scenario.obstacles:
             if o.id > _MAX_OBSTACLE_ID:
@@ -533,6 +617,7 @@ class Camera:
         center = np.array([o.x, o.y, height / 2])
         boxes = o.boxes()
         ppm = self.config.texture_ppm
+        look = self.appearance
 
         def texture(tex, tw, th, tl, eu, ev, n):
             img = np.empty((th, tw), np.float32)
@@ -546,7 +631,12 @@ class Camera:
                     # Which of the obstacle's boxes this tile is a face of.
                     p = tl + eu * (c0 + c1) / 2 + ev * (r0 + r1) / 2 - n * BOX_EDGE / 4
                     box = min(boxes, key=lambda b: float(np.sum((np.array(b.center) - p) ** 2)))
-                    tex.cardboard_tile(img, r0, r1, c0, c1, box.shade, ppm, top)
+                    if look is None or look.obstacle == "project":
+                        tex.cardboard_tile(img, r0, r1, c0, c1, box.shade, ppm, top)
+                    else:
+                        tex.styled_tile(img, r0, r1, c0, c1, box.shade, ppm, top, look)
+                    if look is not None and look.obstacle not in ("project", "seams"):
+                        continue  # these looks have no seams between the boxes
                     if i > 0:  # the seam between two stacked or adjacent boxes
                         _band(img, r0 - 1, r0 + 1, c0, c1, box.shade * 0.45)
                     if j > 0:
@@ -600,8 +690,13 @@ class Camera:
         hx, hy, hz = (room.x_max - room.x_min) / 2, (room.y_max - room.y_min) / 2, room.height / 2
         solids = self.solids
 
+        look = self.appearance
+
         def floor_tex(tex, tw, th, tl, eu, ev, n):
-            img = _floor_albedo(tex, room, tw, th, ppm)
+            if look is None or look.floor == "project":
+                img = _floor_albedo(tex, room, tw, th, ppm)
+            else:
+                img = _plain_albedo(tex, room.floor_shade, look.floor, look.room_noise, tw, th, ppm)
             ambient, key = _floor_shadows(solids, lighting, tw, th, tl, eu, ev)
             return _to_dn(img * (lighting.ambient * ambient + key))
 
@@ -619,7 +714,10 @@ class Camera:
             return _to_dn(rad)
 
         def wall_tex(tex, tw, th, tl, eu, ev, n):
-            img = _wall_albedo(tex, tex.rng, room.wall_shade, tw, th, ppm)
+            if look is None or look.walls == "project":
+                img = _wall_albedo(tex, tex.rng, room.wall_shade, tw, th, ppm)
+            else:
+                img = _plain_albedo(tex, room.wall_shade, look.walls, look.room_noise, tw, th, ppm)
             # Walls are lit from the ceiling: brighter near the top.
             grad = np.linspace(1.1, 0.85, th, dtype=np.float32)[:, None]
             return _to_dn(img * grad * _lit(img, n, lighting) * _contact(th, ev, tl, n))
@@ -1007,6 +1105,18 @@ def _floor_albedo(tex: _Textures, room: Room, tw: int, th: int, ppm: float) -> n
                 _band(img, r - 0.5, r + 0.5, c, c + plank_w, shade * 0.5)
             _band(img, 0, th, c, c + plank_w, 1 + rng.normal(0, 0.06), "mul")
     return img
+
+
+def _plain_albedo(
+    tex: _Textures, shade: float, kind: str, amp: float, tw: int, th: int, ppm: float
+) -> np.ndarray:
+    """A floor or wall without the project's materials: "plain" is one shade (the
+    featureless band an independent renderer shows), "noise" blotches of strength amp."""
+    img = np.full((th, tw), shade, np.float32)
+    if kind == "noise":
+        img *= 1 + amp * _smooth(tex.rng, th, tw, tex.rng.uniform(0.1, 0.6) * ppm)
+        img *= 1 + 0.4 * amp * tex.rng.standard_normal((th, tw)).astype(np.float32)
+    return np.maximum(img, 0.0)
 
 
 def _floor_shadows(

@@ -16,7 +16,11 @@ every frame is rendered by `ocu.sim.camera` in a freshly drawn scene:
 - now and then a second obstacle between the camera and the target, hiding
   part of it (boxes are those of the visible part);
 - about 10 % negatives: no obstacle in view;
-- per-image sensor variation: exposure gain, noise, vignetting, tone, lens blur.
+- per-image sensor variation: exposure gain, noise, vignetting, tone, lens blur;
+- with `DatasetConfig.randomisation` set (`nanonav dataset` sets it unless given
+  --no-randomise), domain randomisation on top: an appearance family per image,
+  wider lighting and sensor ranges, hard negatives (`ocu.sim.randomise`); each
+  image's family is its COCO entry's "appearance".
 
 Output (`generate`): ``out_dir/images/<split>_<index>.png`` and
 ``out_dir/annotations.json`` (COCO detection: images, annotations with bbox
@@ -48,6 +52,7 @@ import numpy as np
 
 from ocu.protocol import ObstacleClass
 from ocu.sim.camera import Camera, CameraConfig, CameraPose, Render
+from ocu.sim.randomise import Randomisation, draw_family, family_rng, randomise
 from ocu.sim.world import (
     DRONE_RADIUS,
     FLOOR_MATERIALS,
@@ -123,6 +128,8 @@ class DatasetConfig:
     optics_blur: tuple[float, float] = (0.4, 1.0)  # px
     clutter_boxes: tuple[int, int] = (0, 4)  # free-standing small boxes (hard negatives)
     max_attempts: int = 40  # views tried per image before a new scene is drawn
+    # Domain randomisation (ocu.sim.randomise); None: the frames as drawn above, unchanged.
+    randomisation: Randomisation | None = None
 
     def __post_init__(self) -> None:
         problems = []
@@ -440,9 +447,24 @@ def _make_image(args: tuple[int, int, ObstacleClass | None, DatasetConfig, str, 
     """Renders and writes image `index`; returns its COCO entries (ids filled later)."""
     seed, index, target, cfg, split, images_dir = args
     rng = np.random.default_rng([seed, index])
+    dr = cfg.randomisation
+    # Its own stream, drawn after the geometry: randomisation off leaves `rng` untouched.
+    dr_rng = family_rng(seed, index)
+    family = draw_family(dr_rng, dr) if dr is not None else None
+    record: dict[str, Any] | None = None
     for _ in range(100):
         view = _draw_view(rng, cfg, target)
-        cam = Camera(view.camera, view.scenario, seed=view.scenario.seed)
+        if dr is None or family is None:  # randomisation off
+            cam = Camera(view.camera, view.scenario, seed=view.scenario.seed)
+        else:
+            rv = randomise(dr_rng, family, dr, view.scenario, view.pose, view.camera, view.exposure)
+            view = replace(
+                view, scenario=rv.scenario, pose=rv.pose, camera=rv.camera, exposure=rv.exposure
+            )
+            record = rv.record
+            cam = Camera(
+                view.camera, view.scenario, seed=view.scenario.seed, appearance=rv.appearance
+            )
         render = cam.render(view.pose, yaw_rate_dps=view.yaw_rate_dps, exposure=view.exposure)
         anns = _annotate(render, cfg)
         if target is None:
@@ -476,6 +498,9 @@ def _make_image(args: tuple[int, int, ObstacleClass | None, DatasetConfig, str, 
         "target_distance_m": view.distance_m,
         "negative": target is None,
     }
+    if record is not None:  # only with randomisation: the file is unchanged without it
+        image["appearance"] = record["family"]
+        image["randomisation"] = record
     return {"image": image, "annotations": anns}
 
 
@@ -491,9 +516,15 @@ def _target_seen(render: Render, cfg: DatasetConfig) -> bool:
     return False
 
 
-def _class_plan(n: int, seed: int, negative_fraction: float) -> list[ObstacleClass | None]:
-    """Targets of the n images: balanced over the classes, ~negative_fraction None."""
-    n_neg = round(n * negative_fraction) if n > 1 else 0
+def _class_plan(
+    n: int, seed: int, negative_fraction: float, at_least: bool = False
+) -> list[ObstacleClass | None]:
+    """Targets of the n images: balanced over the classes, ~negative_fraction None
+    (at_least: never fewer, rounding up, so a small randomised set keeps its share)."""
+    if at_least:
+        n_neg = min(n, math.ceil(n * negative_fraction - 1e-9))
+    else:
+        n_neg = round(n * negative_fraction) if n > 1 else 0
     plan: list[ObstacleClass | None] = [OBSTACLE_CLASSES[i % 4] for i in range(n - n_neg)]
     plan += [None] * n_neg
     order = np.random.default_rng([seed, 0xC1A55]).permutation(n)
@@ -548,7 +579,9 @@ def generate(
     out = Path(out_dir)
     images_dir = out / "images"
     images_dir.mkdir(parents=True, exist_ok=True)
-    plan = _class_plan(n_images, seed, cfg.negative_fraction)
+    plan = _class_plan(
+        n_images, seed, cfg.negative_fraction, at_least=cfg.randomisation is not None
+    )
     jobs = [(seed, k, plan[k], cfg, split_name, str(images_dir)) for k in range(n_images)]
     bar = _progress(n_images, f"{split_name} ({n_images} images)", progress)
     results: list[dict] = []
