@@ -1,120 +1,186 @@
-"""Inference time per frame of the shipped detector: onnxruntime beside PyTorch eager.
+"""Inference time per frame of the shipped detector: PyTorch eager over onnxruntime, as a ratio.
 
-Both engines run the same network at its input size (324 x 244 for the
-shipped model) in one process, one frame at a time, as the OCU does:
+Both engines run the same trained network at its input size (324 x 244 for
+the shipped model) in one process, one frame at a time, as the OCU does:
 
-- ``onnx detect``: ``OnnxDetector.detect`` (normalise, onnxruntime, numpy
-  decoding + NMS), what the OCU pays per frame;
-- ``onnx net``: the onnxruntime session alone;
-- ``torch eager``: the PyTorch model's forward + ``postprocess``, under
-  ``torch.inference_mode``, with the same thread count.
+- ``onnx``: ``OnnxDetector.detect`` on ``--model`` (normalise, onnxruntime,
+  numpy decoding + NMS), what the OCU pays per frame;
+- ``torch``: the training checkpoint ``--checkpoint`` (the shipped
+  ``detector.pth`` by default), loaded as ``nanonav export`` loads it, its
+  forward + ``postprocess`` under ``torch.inference_mode``.
 
-The PyTorch side loads ``--checkpoint`` if given; otherwise it builds the
-architecture from the ONNX file's ``model_config`` metadata with random
-weights (the cost of dense inference does not depend on the weights' values,
-only the detections do). Frames are a COCO folder's images (``--data``) or
-random noise. Each engine: ``--runs`` runs of ``--frames`` frames after a
-warm-up; the median of the runs' ms/frame is reported. Prints figures;
-asserts nothing.
+For each thread count (``--threads``, torch.set_num_threads and the ONNX
+session's intra-op threads; onnxruntime fixes those when a session is made,
+so there is one session per count) the engines alternate run by run, the
+order swapped every pair, so that whatever else loads the machine falls on
+both alike. Each run is ``--frames`` frames; ``--pairs`` pairs of runs. The
+figures: each engine's median ms/frame over its runs, and the median of the
+per-pair ratios torch / onnx with their min-max and interquartile range.
 
-    python benchmarks/bench_inference.py [--model ocu/models/detector.onnx] [--data DIR]
+Frames are a COCO folder's images (``--data``) or, by default,
+``--images`` frames of the simulator's test split rendered into a temporary
+folder (``ocu.sim.dataset.generate``). Prints figures; asserts nothing.
+
+    python benchmarks/bench_inference.py [--threads 1,2] [--pairs 11] [--frames 30] [--data DIR]
 """
 
 from __future__ import annotations
 
 import argparse
-import json
 import os
 import platform
 import statistics
+import tempfile
 import time
 from collections.abc import Callable
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 import torch
 from machine import cpu_model
 
+import ocu
 from ocu.detector import OnnxDetector
-from ocu.train.model import ModelConfig, build_model, postprocess
+from ocu.train.export import load_model
+from ocu.train.model import NanoSSD, postprocess
 from ocu.train.presets import normalise
 
-
-def _frames(data: str | None, n: int, h: int, w: int) -> list[np.ndarray]:
-    if data:
-        from ocu.train.data import CocoFolder
-
-        ds = CocoFolder(data)
-        return [ds.raw(i % len(ds))[0] for i in range(n)]
-    rng = np.random.default_rng(0)
-    return [rng.integers(0, 256, (h, w), dtype=np.uint8) for _ in range(n)]
+MODELS = Path(ocu.__file__).resolve().parent / "models"
+#: Frames run through each engine before timing: the first calls allocate.
+WARMUP_FRAMES = 5
 
 
-def _time(fn: Callable[[np.ndarray], object], frames: list[np.ndarray], runs: int) -> list[float]:
-    for f in frames[:5]:  # warm-up
+def _frames(data: str | Path, n: int) -> list[np.ndarray]:
+    """Up to ``n`` frames of a COCO folder, in image order (cycled if fewer)."""
+    from ocu.train.data import CocoFolder
+
+    ds = CocoFolder(data)
+    return [ds.raw(i % len(ds))[0] for i in range(n)]
+
+
+def _rendered_frames(n: int) -> list[np.ndarray]:
+    """``n`` frames of the simulator's test split (seeded, so every run of the
+    benchmark sees the same frames)."""
+    from ocu.sim.dataset import generate, split_seed
+
+    with tempfile.TemporaryDirectory() as tmp:
+        ann = generate(tmp, n, split_seed(0, "test"), "test", progress=False)
+        return _frames(ann, n)
+
+
+def _ms_per_frame(fn: Callable[[np.ndarray], object], frames: list[np.ndarray]) -> float:
+    t0 = time.perf_counter()
+    for f in frames:
         fn(f)
-    per_run = []
-    for _ in range(runs):
-        t0 = time.perf_counter()
-        for f in frames:
-            fn(f)
-        per_run.append((time.perf_counter() - t0) / len(frames) * 1000)
-    return per_run
+    return (time.perf_counter() - t0) / len(frames) * 1000
 
 
-def main(argv: list[str] | None = None) -> int:
-    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    p.add_argument("--model", default="ocu/models/detector.onnx")
-    p.add_argument("--checkpoint", default=None, help="training checkpoint for PyTorch")
-    p.add_argument("--data", default=None, help="COCO folder to take frames from")
-    p.add_argument("--frames", type=int, default=50)
-    p.add_argument("--runs", type=int, default=7)
-    p.add_argument("--threads", type=int, default=2)
-    args = p.parse_args(argv)
-
-    det = OnnxDetector(args.model, intra_op_threads=args.threads)
-    h, w = det.input_height, det.input_width
-    meta = det._session.get_modelmeta().custom_metadata_map
-    if args.checkpoint:
-        from ocu.train.export import load_model
-
-        model, _ = load_model(args.checkpoint)
-        weights = "checkpoint"
-    else:
-        model = build_model(ModelConfig.from_dict(json.loads(meta["model_config"]))).eval()
-        weights = "random (same architecture)"
-    torch.set_num_threads(args.threads)
-    frames = _frames(args.data, args.frames, h, w)
-
-    def onnx_net(gray: np.ndarray) -> object:
-        return det._run(gray)
-
+def _torch_engine(model: NanoSSD, h: int, w: int) -> Callable[[np.ndarray], object]:
     @torch.inference_mode()
-    def torch_eager(gray: np.ndarray) -> object:
+    def run(gray: np.ndarray) -> object:
         x = normalise(torch.from_numpy(gray))[None, None]
         cls_logits, deltas = model(x)
         return postprocess(cls_logits, deltas, model.anchors, (h, w))
 
+    return run
+
+
+@dataclass
+class Result:
+    threads: int
+    onnx_ms: list[float]  # per run, ms/frame
+    torch_ms: list[float]
+
+    @property
+    def ratios(self) -> list[float]:
+        """torch / onnx of each pair of adjacent runs."""
+        return [t / o for t, o in zip(self.torch_ms, self.onnx_ms, strict=True)]
+
+
+def measure(
+    model_path: Path, model: NanoSSD, frames: list[np.ndarray], threads: int, pairs: int
+) -> Result:
+    torch.set_num_threads(threads)
+    det = OnnxDetector(model_path, intra_op_threads=threads)
+    engines = {"onnx": det.detect, "torch": _torch_engine(model, det.input_height, det.input_width)}
+    for fn in engines.values():
+        for f in frames[:WARMUP_FRAMES]:
+            fn(f)
+    times: dict[str, list[float]] = {"onnx": [], "torch": []}
+    for i in range(pairs):
+        # Swapped every pair: neither engine always runs just after the other.
+        order = ("onnx", "torch") if i % 2 == 0 else ("torch", "onnx")
+        for name in order:
+            times[name].append(_ms_per_frame(engines[name], frames))
+    return Result(threads, times["onnx"], times["torch"])
+
+
+def _quartiles(xs: list[float]) -> tuple[float, float]:
+    q1, _, q3 = statistics.quantiles(xs, n=4, method="inclusive")
+    return q1, q3
+
+
+def format_result(r: Result) -> str:
+    ratios = r.ratios
+    q1, q3 = _quartiles(ratios) if len(ratios) > 1 else (ratios[0], ratios[0])
+    return (
+        f"  {r.threads} thread{'s' if r.threads > 1 else ' '}: "
+        f"onnx median {statistics.median(r.onnx_ms):6.2f} ms/frame "
+        f"({min(r.onnx_ms):.2f}-{max(r.onnx_ms):.2f}), "
+        f"torch median {statistics.median(r.torch_ms):6.2f} ms/frame "
+        f"({min(r.torch_ms):.2f}-{max(r.torch_ms):.2f}); "
+        f"torch/onnx {statistics.median(ratios):.2f}x "
+        f"(pairs min-max {min(ratios):.2f}-{max(ratios):.2f}, IQR {q1:.2f}-{q3:.2f})"
+    )
+
+
+def _thread_counts(text: str) -> list[int]:
+    counts = [int(t) for t in text.split(",") if t.strip()]
+    if not counts or min(counts) < 1:
+        raise argparse.ArgumentTypeError(f"--threads wants counts >= 1 like 1,2; got {text!r}")
+    return counts
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--model", type=Path, default=MODELS / "detector.onnx")
+    p.add_argument(
+        "--checkpoint",
+        type=Path,
+        default=MODELS / "detector.pth",
+        help="training checkpoint for PyTorch (default: the shipped one, the ONNX model's source)",
+    )
+    p.add_argument("--data", default=None, help="COCO folder to take frames from")
+    p.add_argument("--images", type=int, default=30, help="frames to render without --data")
+    p.add_argument("--frames", type=int, default=30, help="frames per run")
+    p.add_argument("--pairs", type=int, default=11, help="pairs of runs (onnx, torch) per count")
+    p.add_argument("--threads", type=_thread_counts, default=[1, 2])
+    args = p.parse_args(argv)
+    if args.frames < 1 or args.pairs < 1 or args.images < 1:
+        p.error("--frames, --pairs and --images must be >= 1")
+
+    model, _ = load_model(args.checkpoint)
+    if args.data:
+        frames = _frames(args.data, args.frames)
+        source = str(args.data)
+    else:
+        rendered = _rendered_frames(args.images)
+        frames = [rendered[i % len(rendered)] for i in range(args.frames)]
+        source = f"{args.images} rendered test-split frames"
+    h, w = frames[0].shape
     print(
         f"machine: {cpu_model()}, {os.cpu_count()} logical CPUs, {platform.system()} "
         f"{platform.release()}; onnxruntime {__import__('onnxruntime').__version__}, "
-        f"torch {torch.__version__}, {args.threads} threads"
+        f"torch {torch.__version__}, threads {','.join(map(str, args.threads))}"
     )
     print(
-        f"model: {args.model} ({Path(args.model).stat().st_size / 2**20:.1f} MiB), input "
-        f"{w}x{h}, PyTorch weights: {weights}; frames: {args.data or 'random'}; "
-        f"{args.runs} runs x {args.frames} frames"
+        f"model: {args.model.name} ({args.model.stat().st_size / 2**20:.1f} MiB) vs "
+        f"{args.checkpoint.name}, input {w}x{h}; frames: {source}; "
+        f"{args.pairs} pairs of alternating runs x {args.frames} frames per thread count"
     )
-    for name, fn in (
-        ("onnx detect", det.detect),
-        ("onnx net", onnx_net),
-        ("torch eager", torch_eager),
-    ):
-        runs = _time(fn, frames, args.runs)
-        print(
-            f"  {name:12s} median {statistics.median(runs):7.2f} ms/frame   "
-            f"min {min(runs):7.2f}  max {max(runs):7.2f}"
-        )
+    for threads in args.threads:
+        print(format_result(measure(args.model, model, frames, threads, args.pairs)), flush=True)
     return 0
 
 
