@@ -258,4 +258,3 @@ def test_cli_rejects_unknown_or_empty_families(
     argv = ["dataset", "--out", str(tmp_path), "--randomise-family", "flat", "--hold-out", "flat"]
     assert main(argv) == 2
     assert "no appearance family" in capsys.readouterr().out
-

@@ -33,7 +33,10 @@ an order of magnitude too slow for >= 100 frames/s on one core:
    texture is made once, when its face is first seen, with the scenario's
    lighting baked in (Lambert per face, floor contact and cast shadows): the
    world is static. Every face draws from its own seeded stream, so a texture
-   does not depend on the order in which faces come into view.
+   does not depend on the order in which faces come into view. An `Appearance`
+   (given only by the data set's domain randomisation) swaps the obstacles',
+   floor's and walls' textures for flat, noisy, taped or printed ones; without
+   one the camera renders the project's look, as the flights see it.
 4. The same polygons go into an id buffer (obstacle id + 1, 0 for the rest), so
    truth boxes are those of each obstacle's *visible* pixels.
 5. A fixed pipeline of image stages, chosen once from the config: rolling
