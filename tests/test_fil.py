@@ -26,7 +26,7 @@ from cflib.crazyflie.commander import Commander
 from cflib.crazyflie.high_level_commander import HighLevelCommander
 
 from ocu.firmware import CommandResult, Event, State, StateFlag
-from ocu.mission import DroneLink
+from ocu.mission import DroneLink, MissionError
 from ocu.protocol import Command, CommandKind, Detection, ObstacleClass, waypoint_chunks
 from ocu.protocol import State as StateMsg
 from ocu.radio import CflibLink
@@ -244,14 +244,29 @@ async def test_takeoff_reaches_the_commanded_height_within_3_s_and_hovers(tmp_pa
 #: A downlink silent this long while STATE comes every 250 ms means the host
 #: did not run the firmware or the bridge (CPU starvation), not a slow drone.
 HOST_STALL_S = 1.0
+#: What the firmware prints when its own loops fall behind the wall clock.
+FIRMWARE_STALL_WARNINGS = ("loop rate is off", "prediction rate off")
+
+
+def firmware_saw_a_stall(backend: FilBackend) -> bool:
+    """The firmware's console says its stabilizer or estimator ran late: the
+    host starved cf2 (the rates are wall clock in SITL)."""
+    return any(w in line for line in backend.process.lines for w in FIRMWARE_STALL_WARNINGS)
 
 
 async def test_the_drone_holds_within_half_a_second_of_losing_the_deck_stream(tmp_path):
     # One retry, on a fresh cf2, only for an attempt during which the host
-    # demonstrably stalled (the downlink went silent); its figures are printed.
+    # demonstrably stalled (the downlink went silent, or the firmware said its
+    # loops ran late); its figures are printed.
     for attempt in range(2):
         async with fil_drone(tmp_path / f"attempt{attempt}") as (_runtime, backend, pilot):
-            await hover(backend, pilot)
+            try:
+                await hover(backend, pilot)
+            except (AssertionError, MissionError) as exc:
+                if attempt == 0 and firmware_saw_a_stall(backend):
+                    fil_log(f"attempt {attempt} void, the firmware ran late: {exc}")
+                    continue
+                raise
             await pilot.upload([(4.0, 0.0)])
             assert await pilot.command(CommandKind.START) == CommandResult.ACCEPTED
             await asyncio.sleep(1.5)  # flying towards B
@@ -263,7 +278,9 @@ async def test_the_drone_holds_within_half_a_second_of_losing_the_deck_stream(tm
                 pilot, lambda s: bool(s.flags & StateFlag.PERCEPTION_HOLD), 2.5
             )
             held_after = time.monotonic() - lost
-            stalled = trace.silence_s > HOST_STALL_S
+            stalled = trace.silence_s > HOST_STALL_S or (
+                s is None and firmware_saw_a_stall(backend)
+            )
             report = (
                 f"{trace}; bridge {backend.bridge.stats()}; "
                 f"console tail {list(backend.process.lines)[-8:]}"
