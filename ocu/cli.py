@@ -252,7 +252,9 @@ def _planner_overrides(args: argparse.Namespace, paper_margin_px: float) -> dict
     mode = planner_mode(args.planner)
     if mode != PlannerMode.PAPER and args.margin_px is not None:
         raise ValueError("--margin-px is the paper planner's (the guard inflates in metres)")
-    overrides: dict[str, float] = {"mode": int(mode), "k_vel": getattr(args, "k_vel", 1.5)}
+    overrides: dict[str, float] = {"mode": int(mode)}
+    if hasattr(args, "k_vel"):  # not for experiment, which sweeps it
+        overrides["k_vel"] = args.k_vel
     if mode == PlannerMode.PAPER:
         overrides["margin_px"] = paper_margin_px if args.margin_px is None else args.margin_px
     return overrides
@@ -266,21 +268,28 @@ def _describe_planner(overrides: dict[str, float]) -> str:
     return "guard planner"
 
 
-def _add_planner_options(parser: argparse.ArgumentParser, paper_margin_px: float) -> None:
+def _add_planner_options(
+    parser: argparse.ArgumentParser,
+    paper_margin_px: float,
+    default: str = DEFAULT_PLANNER,
+    k_vel: bool = True,
+) -> None:
+    """--planner, --margin-px and (unless the command sweeps it) --k-vel."""
     from ocu.firmware import PlannerConfig
 
     paper = PlannerConfig.default().margin_px
     parser.add_argument(
         "--planner",
         choices=["guard", "paper"],
-        default=DEFAULT_PLANNER,
-        help=f"the onboard planner mode ({DEFAULT_PLANNER}): 'guard' places each obstacle in "
+        default=default,
+        help=f"the onboard planner mode ({default}): 'guard' places each obstacle in "
         "the world and steers round it with a clearance in metres; 'paper' is the paper's "
         "Algorithm 2",
     )
-    parser.add_argument(
-        "--k-vel", type=float, default=1.5, help="the paper planner's repulsion strength (1.5)"
-    )
+    if k_vel:
+        parser.add_argument(
+            "--k-vel", type=float, default=1.5, help="the paper planner's repulsion strength (1.5)"
+        )
     parser.add_argument(
         "--margin-px",
         type=_margin,
@@ -435,7 +444,6 @@ def _cmd_experiment(args: argparse.Namespace) -> int:
     except (OSError, ValueError, DetectorError) as exc:
         print(f"nanonav experiment: {exc}")
         return 2
-    planner.pop("k_vel")  # the experiment sweeps it
     base = RunConfig(
         scenario=paper_scenario(),
         fmt=_format(args.format),
@@ -800,20 +808,8 @@ def build_parser() -> argparse.ArgumentParser:
         help="'model' (the shipped ONNX model, default), 'oracle' (the renderer's truth: "
         "perfect perception, the ablation), or an ONNX model file",
     )
-    exp.add_argument(
-        "--planner",
-        choices=["guard", "paper"],
-        default="paper",
-        help="the onboard planner mode: 'paper' (default: the paper's experiment as it was) "
-        "or 'guard'",
-    )
-    exp.add_argument(
-        "--margin-px",
-        type=_margin,
-        default=None,
-        help=f"the paper planner's box inflation on each side, px ({paper_margin_px:g}, the "
-        "paper's)",
-    )
+    # The paper's experiment as it was by default; it sweeps k_vel itself.
+    _add_planner_options(exp, paper_margin_px, default="paper", k_vel=False)
     exp.add_argument("--oracle-noise", type=float, default=0.0, help="oracle box jitter, px")
     exp.add_argument("--oracle-miss", type=float, default=0.0, help="oracle miss rate, 0..1")
     exp.add_argument("--seed", type=int, default=0, help="first run's seed (0)")

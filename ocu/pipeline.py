@@ -21,6 +21,7 @@ import numpy as np
 
 from ocu.cpx import CAPTURE_TO_ARRIVAL_S, Frame, FrameFormat
 from ocu.detector import BoxDetection, Detector, InTurn, best_detection
+from ocu.firmware import PlannerMode
 from ocu.protocol import AGE_UNKNOWN, Detection, ObstacleClass, ProtocolError
 from ocu.radio import LinkError, RadioLink
 from ocu.telemetry import EventKind, FrameRecord, RunLog, SentDetection
@@ -33,11 +34,11 @@ T = TypeVar("T")
 Selection = Callable[[Sequence[BoxDetection], float], "BoxDetection | None"]
 
 
-def selection_for(planner: str) -> Selection:
+def selection_for(mode: PlannerMode) -> Selection:
     """A new box choice for one drone, as its onboard planner mode wants it:
     Algorithm 1's highest score for the paper's; for the guard, which
     remembers obstacles, each one in view in turn, nearest first."""
-    return best_detection if planner == "paper" else InTurn()
+    return best_detection if mode == PlannerMode.PAPER else InTurn()
 
 
 #: Algorithm 1's threshold: a detection counts above this score.

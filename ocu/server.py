@@ -23,7 +23,7 @@ from urllib.parse import urlsplit
 from ocu.cpx import Frame
 from ocu.deck import DeckClient
 from ocu.detector import Detector
-from ocu.firmware import SmConfig
+from ocu.firmware import SmConfig, planner_mode
 from ocu.mission import Mission, MissionResult, MissionTimeouts
 from ocu.pipeline import DronePipeline, PipelineStats, selection_for
 from ocu.radio import CflibLink, RadioLink
@@ -126,7 +126,7 @@ async def fly(
                 runlog=runlog,
                 drone_id=i,
                 capture_time=capture_time,
-                select=selection_for(spec.planner),
+                select=selection_for(planner_mode(spec.planner)),
             )
             run.pipeline = pipeline.stats
             deck = DeckClient(

@@ -104,7 +104,7 @@ def run_lockstep(
     sc = cfg.scenario
     planner = PlannerConfig.default().replace(k_vel=cfg.k_vel, **dict(cfg.planner))
     sm = StateMachine(planner=planner)
-    select = selection_for("paper" if planner.mode == PlannerMode.PAPER else "guard")
+    select = selection_for(PlannerMode(planner.mode))
     drone = SimDrone(cfg.drone, start=sc.start, seed=cfg.seed)
     app = OnboardApp(sm, drone)
     camera = Camera(cfg.camera, sc, seed=cfg.seed)
