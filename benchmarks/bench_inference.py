@@ -1,27 +1,34 @@
-"""Inference time per frame of the shipped detector: PyTorch eager over onnxruntime, as a ratio.
+"""Inference time per frame of the shipped detector, engine against engine, as ratios.
 
-Both engines run the same trained network at its input size (324 x 244 for
+The engines run the same trained network at its input size (324 x 244 for
 the shipped model) in one process, one frame at a time, as the OCU does:
 
-- ``onnx``: ``OnnxDetector.detect`` on ``--model`` (normalise, onnxruntime,
-  numpy decoding + NMS), what the OCU pays per frame;
+- ``session``: the ONNX Runtime session alone (normalise + ``session.run``),
+  the network's cost;
+- ``onnx``: ``OnnxDetector.for_flight(...).detect``, what the OCU pays per
+  frame in flight: the session, then decoding and NMS of the boxes above
+  Algorithm 1's 0.5;
+- ``onnx-eval``: ``OnnxDetector.detect`` at the evaluator's 0.01 threshold
+  (every box COCO mAP needs);
 - ``torch``: the training checkpoint ``--checkpoint`` (the shipped
   ``detector.pth`` by default), loaded as ``nanonav export`` loads it, its
-  forward + ``postprocess`` under ``torch.inference_mode``.
+  forward + ``postprocess`` at 0.5 under ``torch.inference_mode``: PyTorch
+  eager doing the flight's job.
 
 For each thread count (``--threads``, torch.set_num_threads and the ONNX
 session's intra-op threads; onnxruntime fixes those when a session is made,
-so there is one session per count) the engines alternate run by run, the
-order swapped every pair, so that whatever else loads the machine falls on
-both alike. Each run is ``--frames`` frames; ``--pairs`` pairs of runs. The
-figures: each engine's median ms/frame over its runs, and the median of the
-per-pair ratios torch / onnx with their min-max and interquartile range.
+so there is one session per count) the engines take turns run by run, the
+order rotated every round, so that whatever else loads the machine falls on
+all alike. Each run is ``--frames`` frames; ``--rounds`` rounds. The figures:
+each engine's median ms/frame over its runs, and the median of the per-round
+ratios onnx / session (the post-processing's overhead), onnx-eval / session,
+and torch / onnx, with their min-max and interquartile range.
 
 Frames are a COCO folder's images (``--data``) or, by default,
 ``--images`` frames of the simulator's test split rendered into a temporary
 folder (``ocu.sim.dataset.generate``). Prints figures; asserts nothing.
 
-    python benchmarks/bench_inference.py [--threads 1,2] [--pairs 11] [--frames 30] [--data DIR]
+    python benchmarks/bench_inference.py [--threads 1,2] [--rounds 11] [--frames 30] [--data DIR]
 """
 
 from __future__ import annotations
@@ -41,7 +48,7 @@ import torch
 from machine import cpu_model
 
 import ocu
-from ocu.detector import OnnxDetector
+from ocu.detector import FLIGHT_SCORE_THRESHOLD, OnnxDetector
 from ocu.train.export import load_model
 from ocu.train.model import NanoSSD, postprocess
 from ocu.train.presets import normalise
@@ -81,58 +88,74 @@ def _torch_engine(model: NanoSSD, h: int, w: int) -> Callable[[np.ndarray], obje
     def run(gray: np.ndarray) -> object:
         x = normalise(torch.from_numpy(gray))[None, None]
         cls_logits, deltas = model(x)
-        return postprocess(cls_logits, deltas, model.anchors, (h, w))
+        return postprocess(
+            cls_logits, deltas, model.anchors, (h, w), score_threshold=FLIGHT_SCORE_THRESHOLD
+        )
 
     return run
+
+
+ENGINES: tuple[str, ...] = ("session", "onnx", "onnx-eval", "torch")
+#: (numerator, denominator) engines of the ratios printed.
+RATIOS: tuple[tuple[str, str], ...] = (
+    ("onnx", "session"),
+    ("onnx-eval", "session"),
+    ("torch", "onnx"),
+)
 
 
 @dataclass
 class Result:
     threads: int
-    onnx_ms: list[float]  # per run, ms/frame
-    torch_ms: list[float]
+    ms: dict[str, list[float]]  # per engine, ms/frame of each run, one run per round
 
-    @property
-    def ratios(self) -> list[float]:
-        """torch / onnx of each pair of adjacent runs."""
-        return [t / o for t, o in zip(self.torch_ms, self.onnx_ms, strict=True)]
+    def ratios(self, num: str, den: str) -> list[float]:
+        """num / den of each round."""
+        return [a / b for a, b in zip(self.ms[num], self.ms[den], strict=True)]
 
 
 def measure(
-    model_path: Path, model: NanoSSD, frames: list[np.ndarray], threads: int, pairs: int
+    model_path: Path, model: NanoSSD, frames: list[np.ndarray], threads: int, rounds: int
 ) -> Result:
     torch.set_num_threads(threads)
-    det = OnnxDetector(model_path, intra_op_threads=threads)
-    engines = {"onnx": det.detect, "torch": _torch_engine(model, det.input_height, det.input_width)}
+    flight = OnnxDetector.for_flight(model_path, intra_op_threads=threads)
+    full = OnnxDetector(model_path, intra_op_threads=threads)
+    engines: dict[str, Callable[[np.ndarray], object]] = {
+        "session": flight._run,
+        "onnx": flight.detect,
+        "onnx-eval": full.detect,
+        "torch": _torch_engine(model, flight.input_height, flight.input_width),
+    }
     for fn in engines.values():
         for f in frames[:WARMUP_FRAMES]:
             fn(f)
-    times: dict[str, list[float]] = {"onnx": [], "torch": []}
-    for i in range(pairs):
-        # Swapped every pair: neither engine always runs just after the other.
-        order = ("onnx", "torch") if i % 2 == 0 else ("torch", "onnx")
+    times: dict[str, list[float]] = {name: [] for name in ENGINES}
+    for i in range(rounds):
+        # Rotated every round: no engine always runs just after the same one.
+        order = ENGINES[i % len(ENGINES) :] + ENGINES[: i % len(ENGINES)]
         for name in order:
             times[name].append(_ms_per_frame(engines[name], frames))
-    return Result(threads, times["onnx"], times["torch"])
+    return Result(threads, times)
 
 
-def _quartiles(xs: list[float]) -> tuple[float, float]:
-    q1, _, q3 = statistics.quantiles(xs, n=4, method="inclusive")
-    return q1, q3
+def _spread(xs: list[float]) -> str:
+    q1, _, q3 = statistics.quantiles(xs, n=4, method="inclusive") if len(xs) > 1 else (xs[0],) * 3
+    return (
+        f"{statistics.median(xs):.2f} (min-max {min(xs):.2f}-{max(xs):.2f}, IQR {q1:.2f}-{q3:.2f})"
+    )
 
 
 def format_result(r: Result) -> str:
-    ratios = r.ratios
-    q1, q3 = _quartiles(ratios) if len(ratios) > 1 else (ratios[0], ratios[0])
-    return (
-        f"  {r.threads} thread{'s' if r.threads > 1 else ' '}: "
-        f"onnx median {statistics.median(r.onnx_ms):6.2f} ms/frame "
-        f"({min(r.onnx_ms):.2f}-{max(r.onnx_ms):.2f}), "
-        f"torch median {statistics.median(r.torch_ms):6.2f} ms/frame "
-        f"({min(r.torch_ms):.2f}-{max(r.torch_ms):.2f}); "
-        f"torch/onnx {statistics.median(ratios):.2f}x "
-        f"(pairs min-max {min(ratios):.2f}-{max(ratios):.2f}, IQR {q1:.2f}-{q3:.2f})"
-    )
+    lines = [f"  {r.threads} thread{'s' if r.threads > 1 else ''}:"]
+    for name in ENGINES:
+        ms = r.ms[name]
+        lines.append(
+            f"    {name:<10} median {statistics.median(ms):6.2f} ms/frame "
+            f"({min(ms):.2f}-{max(ms):.2f})"
+        )
+    for num, den in RATIOS:
+        lines.append(f"    {num + ' / ' + den:<20} {_spread(r.ratios(num, den))}x")
+    return "\n".join(lines)
 
 
 def _thread_counts(text: str) -> list[int]:
@@ -154,11 +177,13 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--data", default=None, help="COCO folder to take frames from")
     p.add_argument("--images", type=int, default=30, help="frames to render without --data")
     p.add_argument("--frames", type=int, default=30, help="frames per run")
-    p.add_argument("--pairs", type=int, default=11, help="pairs of runs (onnx, torch) per count")
+    p.add_argument(
+        "--rounds", type=int, default=11, help="rounds (one run of each engine) per count"
+    )
     p.add_argument("--threads", type=_thread_counts, default=[1, 2])
     args = p.parse_args(argv)
-    if args.frames < 1 or args.pairs < 1 or args.images < 1:
-        p.error("--frames, --pairs and --images must be >= 1")
+    if args.frames < 1 or args.rounds < 1 or args.images < 1:
+        p.error("--frames, --rounds and --images must be >= 1")
 
     model, _ = load_model(args.checkpoint)
     if args.data:
@@ -177,10 +202,10 @@ def main(argv: list[str] | None = None) -> int:
     print(
         f"model: {args.model.name} ({args.model.stat().st_size / 2**20:.1f} MiB) vs "
         f"{args.checkpoint.name}, input {w}x{h}; frames: {source}; "
-        f"{args.pairs} pairs of alternating runs x {args.frames} frames per thread count"
+        f"{args.rounds} rounds of {len(ENGINES)} engines x {args.frames} frames per thread count"
     )
     for threads in args.threads:
-        print(format_result(measure(args.model, model, frames, threads, args.pairs)), flush=True)
+        print(format_result(measure(args.model, model, frames, threads, args.rounds)), flush=True)
     return 0
 
 

@@ -212,7 +212,7 @@ def _detector(choice: str):
 
     if choice == "oracle":
         return None
-    return OnnxDetector(DEFAULT_MODEL if choice == "model" else Path(choice))
+    return OnnxDetector.for_flight(DEFAULT_MODEL if choice == "model" else Path(choice))
 
 
 def _firmware(args: argparse.Namespace, command: str) -> Path | None:
@@ -674,7 +674,7 @@ def _cmd_fly(args: argparse.Namespace) -> int:
         print(f"nanonav fly: {exc}")
         return 2
     try:
-        detector = OnnxDetector(args.model)
+        detector = OnnxDetector.for_flight(args.model)
     except DetectorError as exc:
         print(f"nanonav fly: {exc}")
         return 2

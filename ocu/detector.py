@@ -51,6 +51,8 @@ import numpy as np
 __all__ = [
     "DEFAULT_CLASS_NAMES",
     "DEFAULT_NMS_IOU",
+    "EVAL_SCORE_THRESHOLD",
+    "FLIGHT_SCORE_THRESHOLD",
     "BoxDetection",
     "Detector",
     "DetectorError",
@@ -71,6 +73,18 @@ BOX_CODER_WEIGHTS: tuple[float, float, float, float] = (10.0, 10.0, 5.0, 5.0)
 BBOX_XFORM_CLIP: float = math.log(1000.0 / 16)
 #: Per-class NMS IoU, torchvision SSD's postprocess value.
 DEFAULT_NMS_IOU = 0.6
+#: Algorithm 1's threshold: a detection counts for flight only above this
+#: score. ``OnnxDetector.for_flight`` decodes only the anchors above it.
+FLIGHT_SCORE_THRESHOLD: float = 0.5
+#: What COCO mAP needs (torchvision SSD's ``score_thresh``): the evaluator's
+#: and the constructor's default.
+EVAL_SCORE_THRESHOLD: float = 0.01
+#: Anchors whose sigmoid logit is this far below the threshold's logit are
+#: skipped before the sigmoid: far more than float32's rounding of the
+#: sigmoid near the threshold, so the exact ``score > threshold`` test that
+#: follows sees every anchor it could pass, and the flight path keeps exactly
+#: the boxes the full path keeps above the same threshold.
+_LOGIT_MARGIN: float = 1e-3
 #: Per class, at most this many candidates enter NMS (torchvision SSD's
 #: ``topk_candidates``): bounds the NMS cost when many anchors pass a low
 #: threshold, as with a poorly trained model.
@@ -289,11 +303,12 @@ class OnnxDetector:
     ``input_size`` (height, width) only double-checks the model's input shape:
     the model file is the authority, since its anchors are built for it.
     ``score_threshold`` and ``nms_iou`` are per class, as in torchvision's SSD
-    (its defaults are 0.01 and 0.45; 0.6 is the TF zoo config's); the low
-    score threshold keeps what COCO mAP needs, and Algorithm 1 applies its own
-    0.5 afterwards. ``providers`` defaults to the CPU alone: a laptop's GPU
-    provider, where installed, must be asked for, so that timings do not
-    change with what happens to be installed.
+    (its defaults are 0.01 and 0.45; 0.6 is the TF zoo config's). Two
+    thresholds, one decoding: the constructor's 0.01 keeps what COCO mAP
+    needs (the evaluator's path), and ``for_flight`` keeps only what
+    Algorithm 1 can use, above 0.5 (the OCU's path). ``providers`` defaults
+    to the CPU alone: a laptop's GPU provider, where installed, must be asked
+    for, so that timings do not change with what happens to be installed.
     """
 
     def __init__(
@@ -301,7 +316,7 @@ class OnnxDetector:
         path: str | Path,
         input_size: tuple[int, int] | None = None,
         providers: Sequence[str] | None = None,
-        score_threshold: float = 0.01,
+        score_threshold: float = EVAL_SCORE_THRESHOLD,
         nms_iou: float = DEFAULT_NMS_IOU,
         max_detections: int = 100,
         intra_op_threads: int = 2,
@@ -316,6 +331,8 @@ class OnnxDetector:
             raise DetectorError(f"model file not found: {path}")
         if not 0.0 <= nms_iou <= 1.0:
             raise DetectorError(f"nms_iou must be in [0, 1], got {nms_iou}")
+        if not 0.0 <= score_threshold < 1.0:
+            raise DetectorError(f"score_threshold must be in [0, 1), got {score_threshold}")
         if max_detections < 1 or pre_nms_top_k < 1:
             raise DetectorError("max_detections and pre_nms_top_k must be >= 1")
         if intra_op_threads < 1:
@@ -352,6 +369,15 @@ class OnnxDetector:
             )
         self.score_activation = activation
         self._activation = _ACTIVATIONS[activation]
+        # With a sigmoid, score > t exactly when logit > log(t / (1 - t)): one
+        # comparison on the raw logits finds the few anchors worth a sigmoid.
+        # (A softmax couples the classes, so it is computed for every anchor.)
+        t = self.score_threshold
+        self._logit_floor = (
+            math.log(t / (1.0 - t)) - _LOGIT_MARGIN
+            if activation == "sigmoid" and t > 0.0
+            else -math.inf
+        )
 
         # One run on a blank frame checks the output shapes against each other
         # and fetches the constant anchors once; it also warms the session up,
@@ -386,6 +412,16 @@ class OnnxDetector:
             self.class_names = DEFAULT_CLASS_NAMES
         else:
             self.class_names = tuple(str(i) for i in range(self.num_classes))
+
+    @classmethod
+    def for_flight(cls, path: str | Path, **kwargs: Any) -> OnnxDetector:
+        """The detector the OCU flies with: it decodes only the boxes scoring
+        above Algorithm 1's threshold, the only ones the drone can be sent.
+        Those boxes are exactly the full path's above the same threshold
+        (per-class NMS only lets a box suppress a lower-scoring one), at a
+        fraction of its post-processing cost."""
+        kwargs.setdefault("score_threshold", FLIGHT_SCORE_THRESHOLD)
+        return cls(path, **kwargs)
 
     def _check_signature(self, input_size: tuple[int, int] | None) -> tuple[int, int]:
         """The model's fixed (H, W), after checking its inputs and outputs
@@ -437,7 +473,15 @@ class OnnxDetector:
     ) -> list[BoxDetection]:
         """Raw (A, C + 1) logits and (A, 4) deltas -> boxes in a frame_h x frame_w
         frame: scores, per-class threshold and top-k, decoding, clipping, NMS."""
-        scores = self._activation(np.asarray(logits, dtype=np.float32))[:, 1:]  # drop background
+        logits = np.asarray(logits, dtype=np.float32)
+        if self._logit_floor > -math.inf:
+            # Sigmoid scores are per class: only the anchors with some class
+            # logit near or above the threshold's need one.
+            rows = np.flatnonzero((logits[:, 1:] > self._logit_floor).any(axis=1))
+            scores = self._activation(logits[rows])[:, 1:]  # drop background
+        else:
+            rows = None
+            scores = self._activation(logits)[:, 1:]
 
         anchor_idx: list[np.ndarray] = []
         class_idx: list[np.ndarray] = []
@@ -453,6 +497,8 @@ class OnnxDetector:
             return []
         cls = np.concatenate(class_idx)
         cand_scores = scores[a, cls]
+        if rows is not None:
+            a = rows[a]  # back to anchor indices
 
         boxes = decode_boxes(np.asarray(deltas)[a], self._anchors[a])
         # Clip in the model's image first (as torchvision does before NMS), then

@@ -20,7 +20,13 @@ from typing import Generic, TypeVar
 import numpy as np
 
 from ocu.cpx import CAPTURE_TO_ARRIVAL_S, Frame, FrameFormat
-from ocu.detector import BoxDetection, Detector, InTurn, best_detection
+from ocu.detector import (
+    FLIGHT_SCORE_THRESHOLD,
+    BoxDetection,
+    Detector,
+    InTurn,
+    best_detection,
+)
 from ocu.firmware import PlannerMode
 from ocu.protocol import AGE_UNKNOWN, Detection, ObstacleClass, ProtocolError
 from ocu.radio import LinkError, RadioLink
@@ -41,8 +47,9 @@ def selection_for(mode: PlannerMode) -> Selection:
     return best_detection if mode == PlannerMode.PAPER else InTurn()
 
 
-#: Algorithm 1's threshold: a detection counts above this score.
-SCORE_THRESHOLD = 0.5
+#: Algorithm 1's threshold: a detection counts above this score (the
+#: detector's flight path decodes only those).
+SCORE_THRESHOLD = FLIGHT_SCORE_THRESHOLD
 
 
 @dataclass

@@ -48,6 +48,10 @@ class _StubDetector:
         if not Path(path).is_file():
             raise DetectorError(f"model file not found: {path}")
 
+    @classmethod
+    def for_flight(cls, path: Any) -> _StubDetector:
+        return cls(path)
+
 
 def _probe_runlog(root: Any, name: str, **kwargs: Any) -> Any:
     # The real RunLog.create makes the folder; so does this, then stops.

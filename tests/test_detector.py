@@ -533,3 +533,53 @@ def test_in_turn_sends_every_obstacle_in_view_nearest_first():
     assert [choose([b, a], 0.5) for _ in range(4)] == [a, b, a, b]
     assert choose([_box(0, 0.3, 40.0)], 0.5) is None
     assert best_detection([b, a]) is b  # Algorithm 1 would only ever send b
+
+
+# --- the flight path ------------------------------------------------------------
+
+
+def _near_threshold_model(tmp_path: Path, num: int = 200) -> tuple[Path, np.ndarray]:
+    """Many overlapping anchors of mixed classes with scores spread around the
+    flight threshold, some a float32 ulp from it, and their logits."""
+    rng = np.random.default_rng(7)
+    x = rng.uniform(0, 60, num)
+    y = rng.uniform(0, 40, num)
+    anchors = np.stack([x, y, x + rng.uniform(5, 20, num), y + rng.uniform(5, 20, num)], 1)
+    logits = rng.normal(-2.0, 2.0, (num, 5)).astype(np.float32)
+    logits[:20, 1] = np.float32(0.0)  # sigmoid exactly 0.5: not strictly above
+    logits[20:40, 2] = np.nextafter(np.float32(0.0), np.float32(1.0))  # a hair above
+    logits[40:60, 3] = np.nextafter(np.float32(0.0), np.float32(-1.0))  # a hair below
+    return make_model(tmp_path / "m.onnx", logits, anchors.astype(np.float32)), logits
+
+
+def test_the_flight_path_keeps_exactly_the_full_path_s_boxes_above_its_threshold(
+    tmp_path: Path,
+) -> None:
+    path, _ = _near_threshold_model(tmp_path)
+    full = OnnxDetector(path, max_detections=400).detect(FRAME)
+    flight = OnnxDetector.for_flight(path, max_detections=400).detect(FRAME)
+    assert flight, "the model must put boxes above 0.5"
+    assert flight == [d for d in full if d.score > 0.5]
+    assert best_detection(flight) == best_detection(full)
+    assert all(d.score > 0.5 for d in flight)
+    assert len(full) > 2 * len(flight)  # the full path does decode more
+
+
+def test_the_flight_path_with_softmax_scores_matches_too(tmp_path: Path) -> None:
+    rng = np.random.default_rng(3)
+    logits = rng.normal(0.0, 3.0, (120, 5)).astype(np.float32)
+    x = rng.uniform(0, 60, 120)
+    anchors = np.stack([x, x * 0.5, x + 15, x * 0.5 + 15], 1).astype(np.float32)
+    path = make_model(
+        tmp_path / "m.onnx", logits, anchors, metadata={"score_activation": "softmax"}
+    )
+    full = OnnxDetector(path, max_detections=400).detect(FRAME)
+    flight = OnnxDetector.for_flight(path, max_detections=400).detect(FRAME)
+    assert flight and flight == [d for d in full if d.score > 0.5]
+
+
+def test_a_score_threshold_outside_zero_to_one_is_refused(tmp_path: Path) -> None:
+    path, _ = _near_threshold_model(tmp_path)
+    for bad in (-0.1, 1.0, 2.0, float("nan")):
+        with pytest.raises(DetectorError, match="score_threshold"):
+            OnnxDetector(path, score_threshold=bad)

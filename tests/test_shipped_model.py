@@ -92,3 +92,33 @@ def test_it_flies_the_demo_with_the_demo_s_settings(detector, fmt) -> None:
         assert out.success, (fmt.name, seed, out.collision_with, out.min_clearance_m)
         assert out.min_clearance_m > 0.03
         assert out.detections_sent == out.frames
+
+
+def test_the_flight_path_picks_the_full_path_s_boxes_on_generated_frames(
+    detector, tmp_path
+) -> None:
+    # Frames of every appearance family, so scores land on both sides of 0.5.
+    import cv2
+
+    from ocu.detector import by_range
+    from ocu.sim.dataset import DatasetConfig, generate
+    from ocu.sim.randomise import Randomisation
+
+    ann = generate(
+        tmp_path / "set",
+        48,
+        seed=21,
+        config=DatasetConfig(randomisation=Randomisation()),
+        progress=False,
+    )
+    flight = OnnxDetector.for_flight(DEFAULT_MODEL)
+    images = json.loads(ann.read_text())["images"]
+    chosen = 0
+    for image in images:
+        gray = cv2.imread(str(ann.parent / "images" / image["file_name"]), cv2.IMREAD_GRAYSCALE)
+        full, fast = detector.detect(gray), flight.detect(gray)
+        assert fast == [d for d in full if d.score > 0.5], image["file_name"]
+        assert best_detection(fast) == best_detection(full)
+        assert by_range(fast) == by_range(full)
+        chosen += best_detection(fast) is not None
+    assert 0 < chosen < len(images)  # both kinds of frame were seen

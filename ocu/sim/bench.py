@@ -571,7 +571,7 @@ def make_detector(choice: str) -> Detector | None:
     from ocu.cli import DEFAULT_MODEL
     from ocu.detector import OnnxDetector
 
-    return OnnxDetector(DEFAULT_MODEL if choice == "model" else Path(choice))
+    return OnnxDetector.for_flight(DEFAULT_MODEL if choice == "model" else Path(choice))
 
 
 def classify(out: Any) -> str:
