@@ -53,11 +53,13 @@ __all__ = [
     "DEFAULT_NMS_IOU",
     "EVAL_SCORE_THRESHOLD",
     "FLIGHT_SCORE_THRESHOLD",
+    "BatchingDetector",
     "BoxDetection",
     "Detector",
     "DetectorError",
     "FakeDetector",
     "OnnxDetector",
+    "batching_for",
     "best_detection",
     "decode_boxes",
     "nms",
@@ -438,8 +440,10 @@ class OnnxDetector:
         if image.type != "tensor(float)":
             raise DetectorError(f"{where}: input 'image' must be float32, got {image.type}")
         shape = image.shape
-        # A dynamic batch dimension (a name or None) is fine: we always feed 1.
+        # A dynamic batch dimension (a name or None) is fine: detect feeds 1,
+        # detect_batch as many frames as are waiting.
         batch_ok = len(shape) == 4 and (shape[0] == 1 or not isinstance(shape[0], int))
+        self._batch_free = batch_ok and not isinstance(shape[0], int)
         if not batch_ok or shape[1] != 1:
             raise DetectorError(f"{where}: input 'image' must be (1, 1, H, W), got {shape}")
         height, width = shape[2], shape[3]
@@ -453,20 +457,45 @@ class OnnxDetector:
             )
         return height, width
 
-    def _run(self, gray: np.ndarray, with_anchors: bool = False) -> list[np.ndarray]:
+    def _input(self, gray: np.ndarray) -> np.ndarray:
+        """A frame as the model takes it: resized and normalised, (H, W) float32."""
         if gray.shape != (self.input_height, self.input_width):
             gray = cv2.resize(
                 gray, (self.input_width, self.input_height), interpolation=cv2.INTER_LINEAR
             )
-        image = _NORMALISE_LUT[gray][None, None]
+        return _NORMALISE_LUT[gray]
+
+    def _run(self, gray: np.ndarray, with_anchors: bool = False) -> list[np.ndarray]:
         names = list(_OUTPUT_NAMES) if with_anchors else list(_OUTPUT_NAMES[:2])
-        return self._session.run(names, {_INPUT_NAME: image})
+        return self._session.run(names, {_INPUT_NAME: self._input(gray)[None, None]})
+
+    @property
+    def batches(self) -> bool:
+        """Whether the model takes several frames in one call (a free batch
+        dimension, as ``nanonav export`` writes it)."""
+        return self._batch_free
 
     def detect(self, gray: np.ndarray) -> list[BoxDetection]:
         """Boxes in ``gray``'s pixels, best first, at most ``max_detections``."""
         check_frame(gray)
         logits, deltas = self._run(gray)
         return self.postprocess(logits[0], deltas[0], gray.shape[0], gray.shape[1])
+
+    def detect_batch(self, grays: Sequence[np.ndarray]) -> list[list[BoxDetection]]:
+        """``detect`` of each frame, in one session call where the model allows
+        it (``batches``), else one call per frame. Frames may differ in size."""
+        for gray in grays:
+            check_frame(gray)
+        if not grays:
+            return []
+        if not self._batch_free or len(grays) == 1:
+            return [self.detect(gray) for gray in grays]
+        images = np.stack([self._input(gray) for gray in grays])[:, None]
+        logits, deltas = self._session.run(list(_OUTPUT_NAMES[:2]), {_INPUT_NAME: images})
+        return [
+            self.postprocess(logits[i], deltas[i], gray.shape[0], gray.shape[1])
+            for i, gray in enumerate(grays)
+        ]
 
     def postprocess(
         self, logits: np.ndarray, deltas: np.ndarray, frame_h: int, frame_w: int
@@ -525,6 +554,96 @@ class OnnxDetector:
                 )
             )
         return out
+
+
+class _Request:
+    __slots__ = ("done", "error", "gray", "lead", "result")
+
+    def __init__(self, gray: np.ndarray) -> None:
+        self.gray = gray
+        self.done = threading.Event()
+        self.lead = False  # woken to run the next batch, not with a result
+        self.result: list[BoxDetection] = []
+        self.error: BaseException | None = None
+
+
+class BatchingDetector:
+    """One inference call for the frames that several drones have waiting.
+
+    Each drone's pipeline calls ``detect`` from its own executor thread, as
+    with any detector. A call that finds no batch running runs one: its own
+    frame and every frame waiting (at most ``max_batch``), in one
+    ``detect_batch``. Calls that arrive meanwhile wait; when the batch is
+    done, the first of them runs the next batch with everyone then waiting.
+    Nothing ever waits for a frame that has not arrived, so one drone alone
+    is served as fast as without batching, and each pipeline's
+    latest-frame-wins slot is untouched: a batch holds at most one frame per
+    drone. One session call at a time also keeps concurrent calls from
+    fighting over the same cores.
+    """
+
+    def __init__(self, detector: OnnxDetector, max_batch: int = 8) -> None:
+        if max_batch < 1:
+            raise DetectorError(f"max_batch must be >= 1, got {max_batch}")
+        self.detector = detector
+        self.max_batch = int(max_batch)
+        self.name = f"batched:{detector.name}"
+        self._lock = threading.Lock()
+        self._pending: list[_Request] = []
+        self._running = False
+        #: batch size -> how many batches of that size ran
+        self.batch_sizes: dict[int, int] = {}
+
+    def detect(self, gray: np.ndarray) -> list[BoxDetection]:
+        check_frame(gray)
+        request = _Request(gray)
+        with self._lock:
+            self._pending.append(request)
+            lead = not self._running
+            self._running = True
+        while not lead:
+            request.done.wait()
+            if not request.lead:
+                break
+            request.lead, lead = False, True
+            request.done.clear()
+        if lead:
+            self._run_batch()
+        if request.error is not None:
+            raise request.error
+        return request.result
+
+    def _run_batch(self) -> None:
+        with self._lock:
+            batch = self._pending[: self.max_batch]
+            del self._pending[: self.max_batch]
+        try:
+            results = self.detector.detect_batch([r.gray for r in batch])
+        except Exception as exc:  # each caller gets the error, as detect would raise it
+            for r in batch:
+                r.error = exc
+        else:
+            for r, result in zip(batch, results, strict=True):
+                r.result = result
+        with self._lock:
+            self.batch_sizes[len(batch)] = self.batch_sizes.get(len(batch), 0) + 1
+            nxt = self._pending[0] if self._pending else None
+            if nxt is None:
+                self._running = False
+            else:
+                nxt.lead = True  # the batch stays "running": nxt runs it
+        for r in batch:
+            r.done.set()
+        if nxt is not None:
+            nxt.done.set()
+
+
+def batching_for(detector: Detector, drones: int) -> Detector:
+    """``detector`` as several drones should share it: a BatchingDetector
+    when there is more than one drone and the model takes batches."""
+    if drones > 1 and isinstance(detector, OnnxDetector) and detector.batches:
+        return BatchingDetector(detector, max_batch=drones)
+    return detector
 
 
 class FakeDetector:

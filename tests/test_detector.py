@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import math
 import random
+import time
 from pathlib import Path
 
 import numpy as np
@@ -20,12 +21,14 @@ from onnx import TensorProto, helper, numpy_helper
 from ocu.detector import (
     BBOX_XFORM_CLIP,
     DEFAULT_CLASS_NAMES,
+    BatchingDetector,
     BoxDetection,
     Detector,
     DetectorError,
     FakeDetector,
     InTurn,
     OnnxDetector,
+    batching_for,
     best_detection,
     by_range,
     decode_boxes,
@@ -583,3 +586,128 @@ def test_a_score_threshold_outside_zero_to_one_is_refused(tmp_path: Path) -> Non
     for bad in (-0.1, 1.0, 2.0, float("nan")):
         with pytest.raises(DetectorError, match="score_threshold"):
             OnnxDetector(path, score_threshold=bad)
+
+
+# --- batching several drones' frames --------------------------------------------
+
+
+def _batch_free_model(tmp_path: Path) -> Path:
+    """A contract model with a free batch dimension: one anchor, whose class-0
+    logit is twice each frame's mean (normalised) brightness, so each frame
+    of a batch gets its own score."""
+    n = 1
+    logits = np.array([[[BG, 0.0, BG, BG, BG]]], np.float32)
+    gain = np.array([[[0.0, 2.0, 0.0, 0.0, 0.0]]], np.float32)
+
+    def const(name: str, value: np.ndarray) -> onnx.NodeProto:
+        return helper.make_node(
+            "Constant", [], [name], value=numpy_helper.from_array(value.astype(np.float32), name)
+        )
+
+    nodes = [
+        helper.make_node("ReduceMean", ["image"], ["m4"], axes=[1, 2, 3], keepdims=1),
+        helper.make_node("Constant", [], ["ax"], value=numpy_helper.from_array(np.array([3]))),
+        helper.make_node("Squeeze", ["m4", "ax"], ["m"]),  # (B, 1, 1)
+        const("lc", logits),
+        const("lg", gain),
+        helper.make_node("Mul", ["m", "lg"], ["lm"]),
+        helper.make_node("Add", ["lm", "lc"], ["cls_logits"]),
+        const("dz", np.zeros((1, n, 4))),
+        helper.make_node("Mul", ["m", "dz"], ["bbox_regression"]),
+        const("anchors", np.array([[0, 0, 10, 10]])),
+    ]
+    graph = helper.make_graph(
+        nodes,
+        "batch_ssd",
+        [helper.make_tensor_value_info("image", TensorProto.FLOAT, ["batch", 1, H, W])],
+        [
+            helper.make_tensor_value_info("cls_logits", TensorProto.FLOAT, ["batch", n, 5]),
+            helper.make_tensor_value_info("bbox_regression", TensorProto.FLOAT, ["batch", n, 4]),
+            helper.make_tensor_value_info("anchors", TensorProto.FLOAT, [n, 4]),
+        ],
+    )
+    model = helper.make_model(graph, opset_imports=[helper.make_opsetid("", 17)])
+    model.ir_version = 8
+    onnx.checker.check_model(model)
+    path = tmp_path / "b.onnx"
+    onnx.save(model, str(path))
+    return path
+
+
+def test_detect_batch_gives_each_frame_its_own_boxes(tmp_path: Path) -> None:
+    det = OnnxDetector(_batch_free_model(tmp_path))
+    assert det.batches
+    frames = [np.full((H, W), v, np.uint8) for v in (0, 127, 200, 255)]
+    frames.append(np.full((H * 2, W * 2), 255, np.uint8))  # another size is scaled back
+    batched = det.detect_batch(frames)
+    assert batched == [det.detect(f) for f in frames]
+    assert len({d[0].score for d in batched[:4]}) == 4
+    assert batched[-1][0].xM == pytest.approx(20.0)
+    assert det.detect_batch([]) == []
+    with pytest.raises(DetectorError, match="uint8"):
+        det.detect_batch([frames[0], frames[0].astype(np.float32)])
+
+
+def test_a_batch_one_model_is_run_frame_by_frame(tmp_path: Path) -> None:
+    path = make_model(tmp_path / "m.onnx", one_hot_logits([(1, 0.9)]), np.array([[0, 0, 5, 5]]))
+    det = OnnxDetector(path)
+    assert not det.batches
+    assert det.detect_batch([FRAME, FRAME]) == [det.detect(FRAME)] * 2
+    assert batching_for(det, 8) is det  # nothing to gain: not wrapped
+
+
+def test_batching_detector_serves_concurrent_callers_each_their_own_result(
+    tmp_path: Path,
+) -> None:
+    import concurrent.futures
+
+    det = OnnxDetector(_batch_free_model(tmp_path))
+    batching = batching_for(det, 8)
+    assert isinstance(batching, BatchingDetector)
+    assert batching_for(det, 1) is det
+    frames = [np.full((H, W), v, np.uint8) for v in range(0, 256, 8)]
+    expected = [det.detect(f) for f in frames]
+    with concurrent.futures.ThreadPoolExecutor(8) as pool:
+        for _ in range(5):
+            assert list(pool.map(batching.detect, frames)) == expected
+    sizes = batching.batch_sizes
+    assert sum(n * count for n, count in sizes.items()) == 5 * len(frames)
+    assert max(sizes) <= 8
+
+
+def test_batching_detector_hands_every_caller_the_detector_s_error(tmp_path: Path) -> None:
+    import concurrent.futures
+
+    class Failing(OnnxDetector):
+        def detect_batch(self, grays):  # type: ignore[override]
+            raise RuntimeError("session died")
+
+    batching = BatchingDetector(Failing(_batch_free_model(tmp_path)), max_batch=4)
+    with concurrent.futures.ThreadPoolExecutor(4) as pool:
+        futures = [pool.submit(batching.detect, FRAME) for _ in range(12)]
+        for f in futures:
+            with pytest.raises(RuntimeError, match="session died"):
+                f.result(timeout=10)
+    # and it still serves after the failures
+    assert BatchingDetector(OnnxDetector(_batch_free_model(tmp_path))).detect(FRAME)
+    with pytest.raises(DetectorError, match="max_batch"):
+        BatchingDetector(OnnxDetector(_batch_free_model(tmp_path)), max_batch=0)
+
+
+def test_frames_that_wait_during_a_batch_go_together_in_the_next(tmp_path: Path) -> None:
+    import concurrent.futures
+
+    class Slow(OnnxDetector):
+        def detect_batch(self, grays):  # type: ignore[override]
+            time.sleep(0.05)
+            return super().detect_batch(grays)
+
+    slow = Slow(_batch_free_model(tmp_path))
+    batching = BatchingDetector(slow, max_batch=8)
+    frames = [np.full((H, W), v, np.uint8) for v in range(0, 240, 30)]
+    with concurrent.futures.ThreadPoolExecutor(8) as pool:
+        results = list(pool.map(batching.detect, frames))
+    assert results == [slow.detect(f) for f in frames]
+    # The first caller runs alone; the others arrive while it runs.
+    assert max(batching.batch_sizes) > 1
+    assert sum(batching.batch_sizes.values()) < len(frames)

@@ -108,3 +108,19 @@ def test_decoded_detections_match_onnx_detector(exported) -> None:
         best = best_detection(onnx_dets)
         if best is not None:
             assert best.class_id == t_cls[0] and best.score == pytest.approx(t_scores[0], abs=1e-4)
+
+
+def test_the_export_takes_batches_that_decode_frame_by_frame_alike(exported) -> None:
+    _, path = exported
+    det = OnnxDetector(path)
+    assert det.batches
+    frames = _frames(3)
+    batched = det.detect_batch(frames)
+    single = [det.detect(f) for f in frames]
+    assert [len(b) for b in batched] == [len(s) for s in single]
+    for b, s in zip(batched, single, strict=True):
+        np.testing.assert_allclose(
+            [[d.score, d.xm, d.ym, d.xM, d.yM] for d in b],
+            [[d.score, d.xm, d.ym, d.xM, d.yM] for d in s],
+            atol=1e-4,
+        )

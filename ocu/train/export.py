@@ -73,6 +73,11 @@ def export_onnx(model: NanoSSD, path: str | Path, metadata: dict[str, str] | Non
             opset_version=OPSET,
             input_names=["image"],
             output_names=["cls_logits", "bbox_regression"],
+            # A free batch dimension, so that the OCU can run the frames of
+            # several drones in one call (ocu.detector.BatchingDetector).
+            dynamic_axes={
+                name: {0: "batch"} for name in ("image", "cls_logits", "bbox_regression")
+            },
             do_constant_folding=True,
         )
     model.train(was_training)
