@@ -11,6 +11,7 @@ import pytest
 
 pytest.importorskip("pycocotools")
 
+import ocu.train.evaluate as evaluate
 from ocu.train.evaluate import (
     coco_map,
     jpeg_degrade,
@@ -276,3 +277,66 @@ def test_record_refuses_a_bad_deck_address(tmp_path, capsys) -> None:
     assert cli([str(tmp_path), "--deck", "nowhere:port"]) == 2
     assert "HOST:PORT" in capsys.readouterr().err
     assert not any(tmp_path.iterdir())
+
+
+def test_top1_outcomes_name_what_the_top1_does_in_each_frame() -> None:
+    gt = _gt(
+        [
+            [(1, [10, 10, 50, 60])],  # 1: right
+            [(1, [10, 10, 50, 60])],  # 2: wrong class
+            [(1, [10, 10, 50, 60])],  # 3: loose (IoU 0.25)
+            [(1, [10, 10, 50, 60])],  # 4: phantom (elsewhere)
+            [(1, [10, 10, 50, 60])],  # 5: missed (top-1 below 0.5)
+            [],  # 6: phantom on an empty frame
+            [],  # 7: quiet
+        ]
+    )
+    dets = [
+        {"image_id": 1, "category_id": 1, "bbox": [10, 10, 50, 60], "score": 0.9},
+        {"image_id": 1, "category_id": 2, "bbox": [200, 10, 50, 60], "score": 0.6},
+        {"image_id": 2, "category_id": 3, "bbox": [12, 10, 50, 60], "score": 0.7},
+        {"image_id": 3, "category_id": 1, "bbox": [10, 10, 20, 37.5], "score": 0.7},
+        {"image_id": 4, "category_id": 1, "bbox": [150, 100, 50, 60], "score": 0.8},
+        {"image_id": 5, "category_id": 1, "bbox": [10, 10, 50, 60], "score": 0.5},
+        {"image_id": 6, "category_id": 4, "bbox": [0, 0, 30, 30], "score": 0.51},
+    ]
+    outcomes = evaluate.top1_outcomes(gt, dets)
+    assert {i: o for i, (o, _) in outcomes.items()} == {
+        1: "right",
+        2: "wrong class",
+        3: "loose",
+        4: "phantom",
+        5: "missed",
+        6: "phantom",
+        7: "quiet",
+    }
+    assert outcomes[1][1]["score"] == 0.9 and outcomes[5][1] is None
+    counts = evaluate.count_outcomes(outcomes)
+    assert counts == {
+        "phantom": 2,
+        "missed": 1,
+        "loose": 1,
+        "wrong class": 1,
+        "right": 1,
+        "quiet": 1,
+    }
+    # recall@0.5 counts the same frames as hits
+    r = recall_at_threshold(gt, dets)
+    assert r["recall"] == pytest.approx(2 / 5)
+    assert r["false_alarm"] == pytest.approx(1 / 2)
+
+
+def test_the_errors_figure_is_written(tmp_path) -> None:
+    gt = _gt([[(1, [10, 10, 50, 60])], []])
+    paths = []
+    for i in (1, 2):
+        p = tmp_path / f"f{i}.png"
+        cv2.imwrite(str(p), np.full((120, 160), 90, np.uint8))
+        paths.append(p)
+    dets = [{"image_id": 2, "category_id": 1, "bbox": [0, 0, 30, 30], "score": 0.8}]
+    out = evaluate.plot_errors(gt, evaluate.top1_outcomes(gt, dets), paths, tmp_path / "e.png")
+    image = cv2.imread(str(out))
+    assert image is not None and image.shape[0] > 200
+    # the top-1 is drawn in red somewhere on the figure
+    red = (image[:, :, 2] > 200) & (image[:, :, 1] < 80) & (image[:, :, 0] < 80)
+    assert red.sum() > 20

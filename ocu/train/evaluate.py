@@ -14,6 +14,10 @@ Metrics (spec/detector.md, the paper's Sec. III-C):
   detection above 0.5 (Algorithm 1, what the planner gets) overlaps a true
   box with IoU >= 0.5, whatever the class; and the share of obstacle-free
   frames that still yield such a detection (false alarms);
+- what the top-1 does per frame (``top1_outcomes``): right, wrong class,
+  loose (IoU 0.1-0.5), missed, phantom (on nothing that is there), quiet
+  (an obstacle-free frame left alone); with ``--out-dir`` a figure of typical
+  errors, ``errors_raw.png`` and ``errors_jpeg.png``;
 - window mAP: mAP@.5 (generic) over each run of ``window`` consecutive frames
   of an ordered sequence (image id order), averaged over the windows, with a
   plot ``window_map.png`` of the per-window values.
@@ -65,9 +69,11 @@ __all__ = [
     "jpeg_degrade",
     "main",
     "merge_classes",
+    "plot_errors",
     "plot_window_map",
     "recall_at_threshold",
     "stored_as_jpeg",
+    "top1_outcomes",
     "window_map",
 ]
 
@@ -266,6 +272,123 @@ def recall_at_threshold(
     }
 
 
+#: What Algorithm 1's top-1 does in a frame, worst first in the figure.
+TOP1_OUTCOMES: tuple[str, ...] = (
+    "phantom",  # a top-1 on an obstacle-free frame, or on no obstacle at all (IoU < 0.1)
+    "missed",  # an obstacle in the frame, no top-1
+    "loose",  # a top-1 overlapping an obstacle, 0.1 <= IoU < 0.5
+    "wrong class",  # a hit (IoU >= 0.5) under another class's name
+    "right",  # a hit of the right class
+    "quiet",  # an obstacle-free frame, no top-1
+)
+#: Below this IoU with every true box a top-1 is about nothing that is there.
+PHANTOM_IOU = 0.1
+
+
+def top1_outcomes(
+    gt: dict[str, Any],
+    dets: Sequence[dict[str, Any]],
+    threshold: float = 0.5,
+    iou: float = 0.5,
+) -> dict[int, tuple[str, dict[str, Any] | None]]:
+    """Per image id, what the top-1 above ``threshold`` does (one of
+    ``TOP1_OUTCOMES``) and the top-1 itself (None if there is none)."""
+    by_img: dict[int, list[dict]] = {}
+    for a in gt["annotations"]:
+        if not a.get("iscrowd", 0):
+            by_img.setdefault(a["image_id"], []).append(a)
+    best: dict[int, dict] = {}
+    for d in dets:
+        if threshold < d["score"] <= 1 and (
+            d["image_id"] not in best or d["score"] > best[d["image_id"]]["score"]
+        ):
+            best[d["image_id"]] = d
+    out: dict[int, tuple[str, dict[str, Any] | None]] = {}
+    for img in gt["images"]:
+        anns = by_img.get(img["id"], [])
+        top = best.get(img["id"])
+        if top is None:
+            out[img["id"]] = ("missed" if anns else "quiet", None)
+            continue
+        tb = _xyxy(top["bbox"])
+        ious = [(_iou(tb, _xyxy(a["bbox"])), a) for a in anns]
+        best_iou = max((v for v, _ in ious), default=0.0)
+        if best_iou < PHANTOM_IOU:
+            outcome = "phantom"
+        elif best_iou < iou:
+            outcome = "loose"
+        elif any(v >= iou and a["category_id"] == top["category_id"] for v, a in ious):
+            outcome = "right"
+        else:
+            outcome = "wrong class"
+        out[img["id"]] = (outcome, top)
+    return out
+
+
+def count_outcomes(outcomes: dict[int, tuple[str, dict[str, Any] | None]]) -> dict[str, int]:
+    counts = dict.fromkeys(TOP1_OUTCOMES, 0)
+    for outcome, _ in outcomes.values():
+        counts[outcome] += 1
+    return counts
+
+
+def plot_errors(
+    gt: dict[str, Any],
+    outcomes: dict[int, tuple[str, dict[str, Any] | None]],
+    paths: Sequence[Path],
+    path: str | Path,
+    per_kind: int = 3,
+    title: str = "",
+) -> Path:
+    """A figure of typical top-1 errors: up to ``per_kind`` frames of each
+    wrong outcome (in image order, so the same frames for every model),
+    true boxes in green, the top-1 in red with its class and score."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from ocu.train.data import load_gray
+
+    names = {c["id"]: c["name"] for c in gt.get("categories", [])}
+    by_img: dict[int, list[dict]] = {}
+    for a in gt["annotations"]:
+        by_img.setdefault(a["image_id"], []).append(a)
+    file_of = {img["id"]: p for img, p in zip(gt["images"], paths, strict=True)}
+    kinds = [k for k in TOP1_OUTCOMES if k not in ("right", "quiet")]
+    picked = {k: [i for i, (o, _) in outcomes.items() if o == k][:per_kind] for k in kinds}
+    fig, axes = plt.subplots(
+        len(kinds), per_kind, figsize=(3.0 * per_kind, 2.4 * len(kinds)), squeeze=False
+    )
+    for row, kind in enumerate(kinds):
+        for col in range(per_kind):
+            ax = axes[row][col]
+            ax.set_xticks([])
+            ax.set_yticks([])
+            if col == 0:
+                ax.set_ylabel(f"{kind}\n({sum(o == kind for o, _ in outcomes.values())})")
+            if col >= len(picked[kind]):
+                ax.set_frame_on(False)
+                continue
+            image_id = picked[kind][col]
+            ax.imshow(load_gray(file_of[image_id]), cmap="gray", vmin=0, vmax=255)
+            for a in by_img.get(image_id, []):
+                x, y, w, h = a["bbox"]
+                ax.add_patch(plt.Rectangle((x, y), w, h, fill=False, ec="lime", lw=1.2))
+            top = outcomes[image_id][1]
+            if top is not None:
+                x, y, w, h = top["bbox"]
+                ax.add_patch(plt.Rectangle((x, y), w, h, fill=False, ec="red", lw=1.2))
+                label = f"{names.get(top['category_id'], top['category_id'])} {top['score']:.2f}"
+                ax.text(x, max(y - 3, 8), label, color="red", fontsize=7)
+    fig.suptitle(title or "top-1 errors (green: truth, red: top-1 above 0.5)", fontsize=10)
+    fig.tight_layout()
+    path = Path(path)
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path
+
+
 def _xyxy(b: Sequence[float]) -> tuple[float, float, float, float]:
     return (b[0], b[1], b[0] + b[2], b[1] + b[3])
 
@@ -403,6 +526,7 @@ def _scores(gt: dict[str, Any], dets: list[dict[str, Any]], window: int) -> dict
         "per_class_map50": per_class.per_class_50,
         "mean_class_map": per_class.map,
         "recall_at_0.5": recall_at_threshold(gt, dets),
+        "top1": count_outcomes(top1_outcomes(gt, dets)),
         "window_map50": wmap,
         "_per_window": per_window,
     }
@@ -458,6 +582,14 @@ def evaluate_folder(
             (out / f"detections_{mode}.json").write_text(json.dumps(dets) + "\n")
             name = "window_map.png" if mode == "raw" else f"window_map_{mode}.png"
             plot_window_map(per_window, out / name, f"window mAP@0.5 ({mode}, {window} frames)")
+            plot_errors(
+                gt,
+                top1_outcomes(gt, dets),
+                paths,
+                out / f"errors_{mode}.png",
+                title=f"{Path(model).name} on {Path(data).name} ({mode}): top-1 errors "
+                "(green: truth, red: top-1 above 0.5)",
+            )
     return report
 
 
@@ -488,6 +620,9 @@ def format_report(r: dict[str, Any]) -> str:
             f"recall@0.5 {_pct(rc['recall'])}  false alarms {_pct(rc['false_alarm'])}  "
             f"({s['detect_ms_per_frame']:.1f} ms/frame)"
         )
+        if "top1" in s:
+            counts = "  ".join(f"{k} {v}" for k, v in s["top1"].items())
+            lines.append(f"       top-1 per frame: {counts}")
         per = "  ".join(f"{k} {_pct(v)}" for k, v in s["per_class_map"].items())
         lines.append(f"       per class mAP@.5:.95: {per}  (mean {_pct(s['mean_class_map'])})")
         sizes = "  ".join(f"{k} {_pct(v)}" for k, v in g.get("by_size", {}).items())
