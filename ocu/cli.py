@@ -300,6 +300,74 @@ def _add_planner_options(
     )
 
 
+def _view_address(text: str) -> tuple[str, int]:
+    """argparse type of --view and view's --bind: HOST:PORT (port 0: any free)."""
+    from ocu.view.model import parse_address
+
+    try:
+        return parse_address(text)
+    except ValueError as exc:
+        raise argparse.ArgumentTypeError(str(exc)) from None
+
+
+def _add_view_options(p: argparse.ArgumentParser) -> None:
+    from ocu.view.model import DEFAULT_HOST, DEFAULT_PORT
+
+    p.add_argument(
+        "--view",
+        nargs="?",
+        type=_view_address,
+        const=(DEFAULT_HOST, DEFAULT_PORT),
+        default=None,
+        metavar="HOST:PORT",
+        help=f"serve the live view, a page that shows each drone's camera with its boxes, "
+        f"the planner's telemetry, a top view and the link's health (default "
+        f"{DEFAULT_HOST}:{DEFAULT_PORT}; read-only; an address other than loopback needs the "
+        "token printed with the URL)",
+    )
+    p.add_argument(
+        "--view-control",
+        action="store_true",
+        help="the live view gets takeoff, start, stop and EMERGENCY buttons (Esc: emergency), "
+        "the mission waits for the operator's takeoff and start, and the page needs the "
+        "token printed with its URL (implies --view)",
+    )
+    p.add_argument(
+        "--record-frames",
+        action="store_true",
+        help="keep the camera frames the detector saw in the run folder (frames/, JPEG, at "
+        "most 10 per second and 200 MB), for nanonav view RUN_DIR",
+    )
+
+
+def _view_server(args: argparse.Namespace, hub: Any) -> Any:
+    """The ViewServer of --view / --view-control (None without); ImportError
+    without aiohttp."""
+    if args.view is None and not args.view_control:
+        return None
+    from ocu.view.model import DEFAULT_HOST, DEFAULT_PORT
+    from ocu.view.server import ViewServer
+
+    host, port = args.view or (DEFAULT_HOST, DEFAULT_PORT)
+    return ViewServer(hub, host, port, control=args.view_control)
+
+
+async def _serving(server: Any, command: str, coro: Coroutine[Any, Any, T]) -> T:
+    """Runs coro with the view served beside it (server None: without)."""
+    if server is None:
+        return await coro
+    try:
+        url = await server.start()
+    except BaseException:
+        coro.close()
+        raise
+    print(f"nanonav {command}: live view at {url}", flush=True)
+    try:
+        return await coro
+    finally:
+        await server.stop()
+
+
 def _cmd_demo(args: argparse.Namespace) -> int:
 
     from ocu.detector import DetectorError
@@ -326,23 +394,45 @@ def _cmd_demo(args: argparse.Namespace) -> int:
         f"{args.format.upper()} frames, {_describe_planner(planner)}, "
         f"detector {'oracle' if detector is None else detector.name}"
     )
+    hub = server = None
+    if args.view is not None or args.view_control:
+        try:
+            from ocu.view.live import LiveHub
+
+            hub = LiveHub()
+            server = _view_server(args, hub)
+        except ImportError as exc:
+            print(f"nanonav demo: the live view needs aiohttp ({exc}): pip install aiohttp")
+            return 2
+    from ocu.view.model import ViewError
+
     try:
         result = asyncio.run(
-            run_demo(
-                scenario,
-                detector,
-                planner=args.planner,
-                k_vel=args.k_vel,
-                margin_px=planner.get("margin_px"),
-                fmt=_format(args.format),
-                seed=args.seed,
-                runs_root=args.runs,
-                firmware=firmware,
+            _serving(
+                server,
+                "demo",
+                run_demo(
+                    scenario,
+                    detector,
+                    planner=args.planner,
+                    k_vel=args.k_vel,
+                    margin_px=planner.get("margin_px"),
+                    fmt=_format(args.format),
+                    seed=args.seed,
+                    runs_root=args.runs,
+                    firmware=firmware,
+                    view=hub,
+                    record_frames=args.record_frames,
+                    operator_gates=args.view_control,
+                ),
             )
         )
     except KeyboardInterrupt:
         print("interrupted: the drone was told to land")
         return 130
+    except ViewError as exc:
+        print(f"nanonav demo: {exc}")
+        return 2
     print((result.folder / "summary.txt").read_text(), end="")
     print(f"run folder: {result.folder} (topview.png, latency.png, logs)")
     return 0 if result.ok else 1
@@ -684,20 +774,45 @@ def _cmd_fly(args: argparse.Namespace) -> int:
     except OSError as exc:
         print(f"nanonav fly: cannot make a run folder under --runs {args.runs}: {exc.strerror}")
         return 2
+    hub = server = recorder = None
+    if args.view is not None or args.view_control or args.record_frames:
+        try:
+            from ocu.view.live import LiveHub
+            from ocu.view.record import FrameRecorder
+
+            hub = LiveHub()
+            server = _view_server(args, hub)
+        except ImportError as exc:
+            print(f"nanonav fly: the live view needs aiohttp ({exc}): pip install aiohttp")
+            return 2
+        if args.record_frames:
+            recorder = FrameRecorder(runlog.folder)
+            hub.frame_sink = recorder.offer
+    from ocu.view.model import ViewError
+
     with runlog:
         print(f"run folder: {runlog.folder}")
         try:
             report = run_stoppable(
-                fly(
-                    specs,
-                    detector,
-                    waypoints,
-                    height=args.height,
-                    runlog=runlog,
-                    timeouts=timeouts,
-                    deck_timeout=args.deck_timeout,
+                _serving(
+                    server,
+                    "fly",
+                    fly(
+                        specs,
+                        detector,
+                        waypoints,
+                        height=args.height,
+                        runlog=runlog,
+                        timeouts=timeouts,
+                        deck_timeout=args.deck_timeout,
+                        view=hub,
+                        operator_gates=args.view_control,
+                    ),
                 )
             )
+        except ViewError as exc:
+            print(f"nanonav fly: {exc}")
+            return 2
         except OperatorStop as stop:
             runlog.event(EventKind.EVENT, str(stop))
             print(f"nanonav fly: {stop}: the drones were told to land")
@@ -708,6 +823,9 @@ def _cmd_fly(args: argparse.Namespace) -> int:
         except (LinkError, FlightError) as exc:
             print(f"nanonav fly: {one_line(exc)}")
             return 1
+        finally:
+            if recorder is not None:
+                recorder.close()
         print(format_summary(runlog.summary()))
     for i, run in enumerate(report.drones):
         result = run.result
@@ -716,6 +834,44 @@ def _cmd_fly(args: argparse.Namespace) -> int:
         )
         print(f"drone {i} ({run.spec.radio}): {status}")
     return 0 if report.completed else 1
+
+
+def _cmd_view(args: argparse.Namespace) -> int:
+    try:
+        from ocu.view.model import ViewError
+        from ocu.view.replay import ReplayError, RunReplay
+        from ocu.view.server import ViewServer
+    except ImportError as exc:
+        print(f"nanonav view: the view needs aiohttp ({exc}): pip install aiohttp")
+        return 2
+    logging.basicConfig(level=logging.WARNING, format="%(levelname)-7s %(name)s: %(message)s")
+    try:
+        replay = RunReplay(args.run_dir)
+    except (ReplayError, OSError) as exc:
+        print(f"nanonav view: {one_line(exc)}")
+        return 2
+    host, port = args.bind
+    server = ViewServer(replay, host, port)
+
+    async def serve() -> None:
+        url = await server.start()
+        span = replay.t_end - replay.t_start
+        frames = "with its camera frames" if replay.has_images else "no camera frames recorded"
+        print(f"nanonav view: {args.run_dir} ({span:.1f} s, {frames}) at {url}", flush=True)
+        print("Ctrl-C stops it")
+        try:
+            await asyncio.Event().wait()
+        finally:
+            await server.stop()
+
+    try:
+        run_stoppable(serve())
+    except ViewError as exc:
+        print(f"nanonav view: {exc}")
+        return 2
+    except OperatorStop:
+        return 0
+    return 0
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -763,6 +919,7 @@ def build_parser() -> argparse.ArgumentParser:
     demo.add_argument("--runs", type=Path, default=Path("runs"), help="run folders root (runs)")
     demo.add_argument("-v", "--verbose", action="store_true", help="log everything")
     _add_firmware_options(demo)
+    _add_view_options(demo)
     demo.set_defaults(func=_cmd_demo)
 
     sim = sub.add_parser(
@@ -1026,7 +1183,29 @@ def build_parser() -> argparse.ArgumentParser:
     fly.add_argument("--bayer", action="store_true", help="the camera is the colour module")
     fly.add_argument("--runs", type=Path, default=Path("runs"), help="where run folders go (runs)")
     fly.add_argument("-v", "--verbose", action="store_true", help="debug logging")
+    _add_view_options(fly)
     fly.set_defaults(func=_cmd_fly)
+
+    view = sub.add_parser(
+        "view",
+        help="replay a run folder in the live view's page, with a timeline",
+        description=textwrap.fill(
+            "Serves the live view's page for a run folder of nanonav fly or nanonav demo: "
+            "its frames (if recorded with --record-frames), boxes, planner telemetry, "
+            "events and paths, with a timeline to scrub and play. Read-only.",
+            width=78,
+        ),
+    )
+    view.add_argument("run_dir", type=Path, metavar="RUN_DIR", help="a run folder")
+    view.add_argument(
+        "--bind",
+        type=_view_address,
+        default=("127.0.0.1", 8765),
+        metavar="HOST:PORT",
+        help="where to serve the page (127.0.0.1:8765; another address than loopback needs "
+        "the token printed with the URL)",
+    )
+    view.set_defaults(func=_cmd_view)
     return parser
 
 

@@ -32,7 +32,7 @@ from ocu.protocol import (
 )
 from ocu.protocol import State as StateMsg
 from ocu.radio import LinkError, RadioLink
-from ocu.telemetry import EventKind, PoseRecord, RunLog
+from ocu.telemetry import EventKind, PlanRecord, PoseRecord, RunLog
 
 log = logging.getLogger(__name__)
 
@@ -47,6 +47,14 @@ KEEPALIVE_PERIOD_S = 0.5
 #: crashed, whatever its state machine says (the OCU's own crash check).
 FLOOR_Z_M = 0.05
 FLOOR_S = 1.0
+#: With the live view's controls (``Mission(gated=True)``), how long the
+#: mission waits for the operator's takeoff, and then start, before it gives up.
+OPERATOR_WAIT_S = 600.0
+#: The operator's commands (the live view's buttons): takeoff and start open
+#: a gated mission's next phase; stop lands the drone and ends the mission
+#: (the protocol's STOP: it has no hover-in-place command); emergency cuts
+#: the motors at once, from any state.
+OPERATOR_COMMANDS = ("takeoff", "start", "stop", "emergency")
 
 
 def _takeoff_failed(s: StateMsg) -> bool:
@@ -108,11 +116,22 @@ class DroneLink:
         self._task: asyncio.Task[None] | None = None
         self._failure: BaseException | None = None
         self._floor_since: float | None = None  # monotonic, see on_floor_s
+        self._abort: str | None = None  # the operator's stop, see abort()
 
     @property
     def failure(self) -> BaseException | None:
         """The radio fault that ended the downlink, if any."""
         return self._failure
+
+    def abort(self, reason: str) -> None:
+        """Ends the wait in progress (and every later one) with MissionError(reason):
+        the operator's stop from the live view. The STATE heartbeat (every
+        250 ms) wakes the wait."""
+        self._abort = self._abort or reason
+
+    @property
+    def abort_reason(self) -> str | None:
+        return self._abort
 
     def start(self) -> None:
         if self._task is None:
@@ -171,6 +190,20 @@ class DroneLink:
             return
         if isinstance(msg, Plan):
             self.status.plan = msg
+            if self.runlog:
+                self.runlog.plan(
+                    PlanRecord(
+                        self.drone_id,
+                        msg.time_ms,
+                        msg.frame_seq,
+                        msg.v_forward,
+                        msg.yaw_rate,
+                        msg.safety,
+                        msg.v_rep,
+                        msg.risk,
+                        time.monotonic(),
+                    )
+                )
             return
         self._on_state(msg)
         async with self._changed:
@@ -224,12 +257,19 @@ class DroneLink:
                 )
 
     async def wait_for(
-        self, predicate: Callable[[StateMsg], bool], timeout: float, what: str
+        self,
+        predicate: Callable[[StateMsg], bool],
+        timeout: float,
+        what: str,
+        abortable: bool = True,
     ) -> StateMsg:
-        """The first STATE that satisfies predicate; MissionError after timeout."""
+        """The first STATE that satisfies predicate; MissionError after timeout,
+        or at once after abort() unless not ``abortable`` (the landing)."""
 
         def ready() -> bool:
             if self._failure is not None or (self._task is not None and self._task.done()):
+                return True
+            if abortable and self._abort is not None:
                 return True
             s = self.status.state
             return s is not None and predicate(s)
@@ -243,6 +283,8 @@ class DroneLink:
             raise MissionError(f"radio link failed while waiting for {what}") from self._failure
         if self._task is not None and self._task.done():
             raise MissionError(f"radio link closed while waiting for {what}")
+        if abortable and self._abort is not None:
+            raise MissionError(self._abort)
         assert self.status.state is not None
         return self.status.state
 
@@ -270,6 +312,7 @@ class Mission:
         runlog: RunLog | None = None,
         drone_id: int = 0,
         command_period_s: float = COMMAND_PERIOD_S,
+        gated: bool = False,
     ) -> None:
         self.link = link
         self.drone = drone or DroneLink(link, drone_id, runlog)
@@ -284,6 +327,47 @@ class Mission:
         self._seq = 0
         self._last_command: bytes | None = None
         self._keepalive: asyncio.Task[None] | None = None
+        # The operator's takeoff and start wait for their command (the live
+        # view's --view-control); without, the mission flies by itself.
+        self.gated = gated
+        self._operator_go: set[str] = set()
+        self._operator_tasks: set[asyncio.Task[None]] = set()
+
+    # -- the operator (the live view's buttons)
+
+    def operator(self, command: str) -> str:
+        """Acts on the operator's command (OPERATOR_COMMANDS); returns what it
+        did, in words. ValueError for another command. Call on the event loop."""
+        if command not in OPERATOR_COMMANDS:
+            raise ValueError(f"unknown operator command {command!r}")
+        if self.runlog:
+            self.runlog.event(EventKind.COMMAND, f"operator {command} (live view)", self.drone_id)
+        log.warning("drone %d: operator %s (live view)", self.drone_id, command)
+        if command == "emergency":
+            task = asyncio.get_running_loop().create_task(self._emergency())
+            self._operator_tasks.add(task)
+            task.add_done_callback(self._operator_tasks.discard)
+            self.drone.abort("operator emergency (live view)")
+            return "emergency: motors off"
+        if command == "stop":
+            self.drone.abort("operator stop (live view)")
+            return "stop: the drone lands"
+        if not self.gated:
+            return f"{command}: ignored, the mission flies by itself (no --view-control)"
+        self._operator_go.add(command)
+        return f"{command}: go"
+
+    async def _emergency(self) -> None:
+        with contextlib.suppress(MissionError):  # obeyed every time: resent until confirmed
+            await self._command(CommandKind.EMERGENCY, abortable=False)
+
+    async def _gate(self, command: str) -> None:
+        if self.gated:
+            await self.drone.wait_for(
+                lambda s: command in self._operator_go,
+                OPERATOR_WAIT_S,
+                f"the operator's {command} (live view)",
+            )
 
     # -- sending
 
@@ -304,7 +388,7 @@ class Mission:
         log.info("drone %d: command %s (seq %d)", self.drone_id, kind.name.lower(), self._seq)
         return cmd
 
-    async def _command(self, kind: CommandKind, arg: float = 0.0) -> None:
+    async def _command(self, kind: CommandKind, arg: float = 0.0, abortable: bool = True) -> None:
         """Sends a command until STATE confirms it; MissionError if refused."""
         cmd = self._new_command(kind, arg)
         packet = cmd.serialize()
@@ -323,8 +407,10 @@ class Mission:
                 raise MissionError(f"the drone did not confirm {kind.name.lower()}")
             with contextlib.suppress(MissionError):
                 await self.drone.wait_for(
-                    answered, min(self.command_period_s, remaining), "confirmation"
+                    answered, min(self.command_period_s, remaining), "confirmation", abortable
                 )
+            if abortable and self.drone.abort_reason is not None:
+                raise MissionError(self.drone.abort_reason)
             if self.drone.failure is not None:
                 raise MissionError("radio link failed") from self.drone.failure
             s = self.drone.status.state
@@ -372,6 +458,8 @@ class Mission:
                 await self._send(chunk.serialize())
             with contextlib.suppress(MissionError):
                 await self.drone.wait_for(loaded, self.command_period_s, "the plan")
+            if self.drone.abort_reason is not None:
+                raise MissionError(self.drone.abort_reason)
             s = self.drone.status.state
             if s is not None and loaded(s):
                 break
@@ -405,6 +493,7 @@ class Mission:
                 )
             await self._upload_plan()
             await self._wait_can_take_off()
+            await self._gate("takeoff")
             await self._command(CommandKind.TAKEOFF, self.height)
             s = await self.drone.wait_for(
                 lambda s: s.state == State.HOVERING or _takeoff_failed(s),
@@ -413,6 +502,7 @@ class Mission:
             )
             if s.state != State.HOVERING:
                 raise MissionError(f"the takeoff failed: {Event(s.event).name.lower()}")
+            await self._gate("start")
             await self._command(CommandKind.START)
             started = time.monotonic()
             await self.drone.wait_for(
@@ -485,9 +575,9 @@ class Mission:
                 return True
             if s.state != State.STOPPING:
                 with contextlib.suppress(MissionError):
-                    await self._command(CommandKind.STOP)
+                    await self._command(CommandKind.STOP, abortable=False)
             await self.drone.wait_for(
-                lambda s: s.state == State.GROUND, self.timeouts.landing, "ground"
+                lambda s: s.state == State.GROUND, self.timeouts.landing, "ground", False
             )
             return True
         except Exception as exc:

@@ -18,6 +18,7 @@ import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import TYPE_CHECKING
 from urllib.parse import urlsplit
 
 from ocu.cpx import Frame
@@ -28,6 +29,9 @@ from ocu.mission import Mission, MissionResult, MissionTimeouts
 from ocu.pipeline import DronePipeline, PipelineStats, selection_for
 from ocu.radio import CflibLink, RadioLink
 from ocu.telemetry import EventKind, RunLog, RunSummary
+
+if TYPE_CHECKING:
+    from ocu.view.live import LiveHub
 
 log = logging.getLogger(__name__)
 
@@ -65,6 +69,9 @@ class DroneSpec:
     # The onboard planner mode the drone flies ("guard" or "paper"): it picks
     # which box of a frame the DETECTION carries (ocu.pipeline.selection_for).
     planner: str = "guard"
+    # The paper planner's box inflation the drone flies with, px, where known:
+    # the live view draws the inflated box and the critical window with it.
+    margin_px: float | None = None
 
 
 @dataclass
@@ -96,12 +103,22 @@ async def fly(
     link_factory: Callable[[str], RadioLink] = CflibLink,
     capture_time: Callable[[Frame], float | None] | None = None,
     deck_timeout: float = DEFAULT_DECK_TIMEOUT_S,
+    view: LiveHub | None = None,
+    operator_gates: bool = False,
 ) -> FlightReport:
     """Flies every drone's mission at once; each lands on its own failure.
 
     No mission starts (so no drone takes off) before every drone's deck has
     sent a frame and its pipeline a DETECTION: FlightError after
-    ``deck_timeout`` s otherwise. LinkError where a radio does not open."""
+    ``deck_timeout`` s otherwise. LinkError where a radio does not open.
+    ``view``: the live view's hub (ocu.view.live), fed from the run log (so it
+    needs ``runlog``) and from each drone's detector, deck and downlink.
+    ``operator_gates``: each mission waits for the operator's takeoff and
+    start (the live view's controls)."""
+    if view is not None:
+        if runlog is None:
+            raise ValueError("the live view follows the run log: fly(view=...) needs runlog")
+        runlog.add_listener(view.on_record)
     report = FlightReport(folder=runlog.folder if runlog else None)
     executor = concurrent.futures.ThreadPoolExecutor(
         max_workers=max(len(drones), 1), thread_name_prefix="detector"
@@ -118,9 +135,29 @@ async def fly(
             links.append(link)
             await link.open()
             if runlog:
-                runlog.event(EventKind.EVENT, f"radio {spec.radio} open", i)
+                runlog.event(
+                    EventKind.EVENT,
+                    f"radio {spec.radio} open",
+                    i,
+                    planner=spec.planner,
+                    margin_px=spec.margin_px,
+                )
+            drone_detector = detector
+            if view is not None:
+                from ocu.view.model import DroneInfo
+
+                view.add_drone(
+                    DroneInfo(
+                        i,
+                        f"drone {i} ({spec.radio})",
+                        spec.planner,
+                        spec.margin_px if spec.planner == "paper" else None,
+                        tuple(waypoints),
+                    )
+                )
+                drone_detector = view.tap(i, detector)
             pipeline = DronePipeline(
-                detector,
+                drone_detector,
                 link,
                 executor=executor,
                 runlog=runlog,
@@ -140,9 +177,17 @@ async def fly(
             deck.start()
             tasks.append(asyncio.get_running_loop().create_task(pipeline.run()))
             mission = Mission(
-                link, waypoints, height=height, timeouts=timeouts, runlog=runlog, drone_id=i
+                link,
+                waypoints,
+                height=height,
+                timeouts=timeouts,
+                runlog=runlog,
+                drone_id=i,
+                gated=operator_gates,
             )
             missions.append(mission)
+            if view is not None:
+                view.attach(i, deck=deck, stats=pipeline.stats, link=mission.drone, mission=mission)
         await _wait_for_detections(report.drones, decks, deck_timeout, runlog)
         results = await asyncio.gather(*(m.run() for m in missions), return_exceptions=True)
         for run, result in zip(report.drones, results, strict=True):
@@ -160,6 +205,8 @@ async def fly(
         for link in links:
             await link.close()
         executor.shutdown(wait=False, cancel_futures=True)
+        if view is not None and runlog is not None:
+            runlog.remove_listener(view.on_record)
     if runlog:
         report.summary = runlog.summary()
     return report

@@ -6,9 +6,19 @@ A run folder (for example ``runs/2026-12-13T20-15-00_corridor/``) holds
   timestamps along the pipeline (arrival, decode, inference, send), what was
   sent, and whether the frame was dropped as stale;
 - ``pose.jsonl``: one ``PoseRecord`` per POSE message (100 Hz from the drone);
+- ``plan.jsonl``: one ``PlanRecord`` per PLAN message (the planner's output,
+  25 Hz while it drives);
 - ``events.jsonl``: one ``EventRecord`` per state change, event, command or
   error, with wall-clock time;
-- ``summary.json``: the ``RunSummary`` written when the log closes.
+- ``summary.json``: the ``RunSummary`` written when the log closes;
+- ``clock.json``: the wall clock and the monotonic clock read together when
+  the log opened, so events (wall clock) line up with the other records
+  (monotonic) when a run is replayed (``nanonav view``).
+
+Listeners (``add_listener``) see every record as it is written: the live view
+(``ocu.view``) follows a flight through them. A listener must be quick (it runs
+on the writer's thread, usually the event loop); its exceptions are logged and
+never reach the writer.
 
 Lines are buffered and flushed at least every ``flush_interval_s`` (0.5 s) by a
 background thread, and at close; a ``with RunLog(...)`` block closes the log
@@ -25,6 +35,7 @@ from __future__ import annotations
 
 import contextlib
 import json
+import logging
 import math
 import re
 import threading
@@ -36,12 +47,19 @@ from pathlib import Path
 from types import TracebackType
 from typing import IO, Any
 
+log = logging.getLogger(__name__)
+
+#: What a listener is called with: the file's name (FRAMES_FILE, POSE_FILE,
+#: PLAN_FILE, EVENTS_FILE) and the record written to it.
+Listener = Callable[[str, Any], None]
+
 __all__ = [
     "FLUSH_INTERVAL_S",
     "EventKind",
     "EventRecord",
     "FrameRecord",
     "LatencyStats",
+    "PlanRecord",
     "PoseRecord",
     "RunLog",
     "RunSummary",
@@ -62,6 +80,8 @@ FLUSH_INTERVAL_S: float = 0.5
 
 FRAMES_FILE = "frames.jsonl"
 POSE_FILE = "pose.jsonl"
+PLAN_FILE = "plan.jsonl"
+CLOCK_FILE = "clock.json"
 EVENTS_FILE = "events.jsonl"
 SUMMARY_FILE = "summary.json"
 
@@ -124,6 +144,21 @@ class PoseRecord:
     y: float  # m
     z: float  # m
     yaw_deg: float  # deg, counter-clockwise positive
+    arrival: float | None = None  # OCU monotonic clock, s
+
+
+@dataclass(slots=True)
+class PlanRecord:
+    """One PLAN message from the drone: the planner's output on one tick."""
+
+    drone_id: int
+    time_ms: int  # drone clock
+    frame_seq: int  # the last frame the planner observed
+    v_forward: float  # m/s, commanded (v_d)
+    yaw_rate: float  # deg/s, commanded, + = left
+    safety: float  # filtered safety factor S, [0, 1]
+    v_rep: float  # filtered repulsive velocity, + = turn left
+    risk: float  # collision risk of the last observation, [0, 1]
     arrival: float | None = None  # OCU monotonic clock, s
 
 
@@ -369,8 +404,15 @@ class RunLog:
         # Append, never truncate: reopening a folder must not erase a run.
         self._files: dict[str, IO[str]] = {
             name: open(self.folder / name, "a", encoding="utf-8")  # noqa: SIM115 (closed in close())
-            for name in (FRAMES_FILE, POSE_FILE, EVENTS_FILE)
+            for name in (FRAMES_FILE, POSE_FILE, PLAN_FILE, EVENTS_FILE)
         }
+        if not (self.folder / CLOCK_FILE).exists():  # a reopened folder keeps its first
+            (self.folder / CLOCK_FILE).write_text(
+                json.dumps({"wall": self._wall_clock(), "monotonic": time.monotonic()}) + "\n",
+                encoding="utf-8",
+            )
+        self._listeners: list[Listener] = []
+        self._listener_errors = 0
         self._dirty = False
         self._last_flush = time.monotonic()
         # Frames only (a few hundred bytes each, ~30 per second): the summary
@@ -400,12 +442,30 @@ class RunLog:
             self._dirty = True
             if time.monotonic() - self._last_flush >= self.flush_interval_s:
                 self._flush_locked()
+        for listener in tuple(self._listeners):
+            try:
+                listener(file, record)
+            except Exception:  # a viewer's fault must never stop the flight's log
+                self._listener_errors += 1
+                if self._listener_errors <= 3 or self._listener_errors % 1000 == 0:
+                    log.exception("run log listener failed (%d so far)", self._listener_errors)
+
+    def add_listener(self, listener: Listener) -> None:
+        """Calls ``listener(file, record)`` after each record is written."""
+        self._listeners.append(listener)
+
+    def remove_listener(self, listener: Listener) -> None:
+        with contextlib.suppress(ValueError):
+            self._listeners.remove(listener)
 
     def frame(self, record: FrameRecord) -> None:
         self._write(FRAMES_FILE, record)
 
     def pose(self, record: PoseRecord) -> None:
         self._write(POSE_FILE, record)
+
+    def plan(self, record: PlanRecord) -> None:
+        self._write(PLAN_FILE, record)
 
     def log_event(self, record: EventRecord) -> None:
         self._write(EVENTS_FILE, record)

@@ -16,7 +16,7 @@ import logging
 import math
 from dataclasses import asdict, dataclass
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 from ocu.cpx import Frame, FrameFormat
 from ocu.crtp_udp import Impairment
@@ -25,10 +25,13 @@ from ocu.firmware import PlannerMode, planner_mode
 from ocu.mission import MissionTimeouts
 from ocu.server import DroneSpec, FlightReport, fly
 from ocu.sim.oracle import OracleDetector, OracleErrors
-from ocu.sim.report import plot_firmware_log, plot_latency, plot_topview
+from ocu.sim.report import footprint_corners, plot_firmware_log, plot_latency, plot_topview
 from ocu.sim.runtime import SimConfig, SimOutcome, SimRuntime
 from ocu.sim.world import Scenario
 from ocu.telemetry import EventKind, RunLog, format_summary, load_jsonl
+
+if TYPE_CHECKING:
+    from ocu.view.live import LiveHub
 
 log = logging.getLogger(__name__)
 
@@ -70,6 +73,9 @@ async def run_demo(
     timeouts: MissionTimeouts | None = None,
     firmware: Path | None = None,
     radio_loss: float = 0.0,
+    view: LiveHub | None = None,
+    record_frames: bool = False,
+    operator_gates: bool = False,
 ) -> DemoResult:
     """Flies the scenario with the simulator and the OCU in this process.
     ``planner``: the onboard planner's mode, "guard" (default) or "paper";
@@ -78,7 +84,12 @@ async def run_demo(
     ``firmware``: a ``cf2`` (ocu.sim.fil.build) to fly the real firmware in the
     loop instead of the kinematic drone; its console goes to the run folder.
     ``radio_loss``: the kinematic drone's radio loses this fraction of the
-    packets each way (seeded)."""
+    packets each way (seeded).
+    ``view``: the live view's hub (ocu.view.live), also given the world's
+    obstacles and the drone's true position; ``record_frames``: the camera
+    frames go to the run folder as JPEG (ocu.view.record), for replay;
+    ``operator_gates``: the mission waits for the operator's takeoff and start
+    (the live view's controls)."""
     mode = planner_mode(planner)
     if margin_px is not None and mode != PlannerMode.PAPER:
         raise ValueError("margin_px is the paper planner's (the guard inflates in metres)")
@@ -102,20 +113,51 @@ async def run_demo(
 
             backend = FilBackend(config, firmware, runlog.folder)
         runtime = SimRuntime(config, backend=backend)
+        recorder = None
+        if record_frames:
+            from ocu.view.live import LiveHub
+            from ocu.view.record import FrameRecorder
+
+            view = view or LiveHub()
+            recorder = FrameRecorder(runlog.folder)
+            view.frame_sink = recorder.offer
+        if view is not None:
+            _show_world(view, runtime, scenario)
         try:
             await runtime.start()
             report, chosen = await _fly_demo(
-                runtime, runlog, scenario, detector, seed, timeouts, mode.name.lower()
+                runtime,
+                runlog,
+                scenario,
+                detector,
+                seed,
+                timeouts,
+                mode.name.lower(),
+                view,
+                operator_gates,
             )
         except BaseException:
             await runtime.stop()
             raise
+        finally:
+            if recorder is not None:
+                recorder.close()
     try:  # after the run log is closed: its files are complete
         outcome = runtime.outcome()
         write_artifacts(runlog.folder, scenario, runtime, outcome, report, chosen)
         return DemoResult(runlog.folder, outcome, report, chosen)
     finally:
         await runtime.stop()
+
+
+def _show_world(view: LiveHub, runtime: SimRuntime, scenario: Scenario) -> None:
+    """The live view's top view of the simulation: obstacles and the truth."""
+
+    def truth() -> tuple[float, float]:
+        t = runtime.drone.truth()
+        return t.x, t.y
+
+    view.set_world(0, [footprint_corners(fp) for fp in scenario.footprints()], truth)
 
 
 async def _fly_demo(
@@ -126,6 +168,8 @@ async def _fly_demo(
     seed: int,
     timeouts: MissionTimeouts | None,
     planner_name: str,
+    view: LiveHub | None = None,
+    operator_gates: bool = False,
 ) -> tuple[FlightReport, str]:
     """The OCU's flight against the running simulator; (report, detector name)."""
     chosen = detector or oracle_for(runtime, seed=seed)
@@ -137,14 +181,17 @@ async def _fly_demo(
 
     host, port = runtime.deck_address
     folder = runlog.folder
+    margin = runtime.config.planner_config().margin_px if planner_name == "paper" else None
     flight = asyncio.ensure_future(
         fly(
-            [DroneSpec(host, port, runtime.radio_uri, planner=planner_name)],
+            [DroneSpec(host, port, runtime.radio_uri, planner=planner_name, margin_px=margin)],
             chosen,
             list(scenario.waypoints),
             runlog=runlog,
             timeouts=timeouts,
             capture_time=capture_time,
+            view=view,
+            operator_gates=operator_gates,
         )
     )
     crashed_at: float | None = None
@@ -192,7 +239,36 @@ def write_artifacts(
     if (folder / "firmware_log.csv").is_file():
         plot_firmware_log(folder / "firmware_log.csv", folder / "firmware.png")
     (folder / "outcome.json").write_text(json.dumps(_jsonable(asdict(outcome)), indent=1))
+    write_world(folder, scenario, runtime)
     (folder / "summary.txt").write_text(summary_text(scenario, outcome, report, detector) + "\n")
+
+
+#: The true path in world.json: one sample in this many of the drone's
+#: history (10 Hz: every 10th control tick).
+WORLD_TRUTH_STEP = 1
+
+
+def write_world(folder: Path, scenario: Scenario, runtime: SimRuntime) -> None:
+    """world.json: what `nanonav view` needs of the simulation to draw a run's
+    top view (obstacles, true path on the OCU's monotonic clock) and its
+    frames (the planner and its box margin)."""
+    cfg = runtime.config.planner_config()
+    paper = cfg.mode == PlannerMode.PAPER
+    t0 = runtime.t0 or 0.0
+    history = runtime.drone.history
+    world = {
+        "scenario": scenario.name,
+        "planner": "paper" if paper else "guard",
+        "margin_px": cfg.margin_px if paper else None,
+        "start": list(scenario.start[:2]),
+        "waypoints": [list(w) for w in scenario.waypoints],
+        "obstacles": [[list(c) for c in footprint_corners(fp)] for fp in scenario.footprints()],
+        "truth": [
+            [round(t0 + s.t, 4), round(s.truth.x, 4), round(s.truth.y, 4)]
+            for s in history[::WORLD_TRUTH_STEP]
+        ],
+    }
+    (folder / "world.json").write_text(json.dumps(_jsonable(world)) + "\n")
 
 
 def summary_text(
