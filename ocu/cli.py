@@ -1215,6 +1215,7 @@ DELEGATED = {
     "train": ("ocu.train.train", "train the obstacle detector (PyTorch; the [train] extra)"),
     "export": ("ocu.train.export", "export a trained checkpoint to the OCU's ONNX model"),
     "eval": ("ocu.train.evaluate", "COCO mAP, recall and window mAP of a model on a dataset"),
+    "quantise": ("ocu.train.quantise", "static int8 quantisation of the ONNX model (ONNX Runtime)"),
     "record": ("ocu.train.record", "save frames from a live deck stream for labelling"),
 }
 
