@@ -23,7 +23,7 @@ from urllib.parse import urlsplit
 
 from ocu.cpx import Frame
 from ocu.deck import DeckClient
-from ocu.detector import Detector
+from ocu.detector import Detector, batching_for
 from ocu.firmware import SmConfig, planner_mode
 from ocu.mission import Mission, MissionResult, MissionTimeouts
 from ocu.pipeline import DronePipeline, PipelineStats, selection_for
@@ -120,6 +120,8 @@ async def fly(
             raise ValueError("the live view follows the run log: fly(view=...) needs runlog")
         runlog.add_listener(view.on_record)
     report = FlightReport(folder=runlog.folder if runlog else None)
+    # Several drones share one inference call when their frames wait together.
+    detector = batching_for(detector, len(drones))
     executor = concurrent.futures.ThreadPoolExecutor(
         max_workers=max(len(drones), 1), thread_name_prefix="detector"
     )
