@@ -435,6 +435,8 @@ def _cmd_demo(args: argparse.Namespace) -> int:
         return 2
     print((result.folder / "summary.txt").read_text(), end="")
     print(f"run folder: {result.folder} (topview.png, latency.png, logs)")
+    if hub is not None:
+        print(f"replay it: nanonav view {result.folder}")
     return 0 if result.ok else 1
 
 

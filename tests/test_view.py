@@ -486,6 +486,17 @@ def test_cli_view_errors_are_one_line(tmp_path, capsys):
 
     assert main(["view", str(tmp_path / "missing")]) == 2
     assert "no such folder" in capsys.readouterr().out
+    with socket.socket() as taken:  # before anything flies
+        taken.bind(("127.0.0.1", 0))
+        taken.listen()
+        port = taken.getsockname()[1]
+        args = ["demo", "--detector", "oracle", "--runs", str(tmp_path), "--view", f":{port}"]
+        assert main(args) == 2
+        out = capsys.readouterr().out
+        assert f"cannot serve the view on 127.0.0.1:{port}" in out and "mission" not in out
+        write_run(tmp_path / "run")
+        assert main(["view", str(tmp_path / "run"), "--bind", f"127.0.0.1:{port}"]) == 2
+        assert f"cannot serve the view on 127.0.0.1:{port}" in capsys.readouterr().out
     with pytest.raises(SystemExit):
         main(["demo", "--view", "host:port"])
     assert "is not HOST:PORT" in capsys.readouterr().err

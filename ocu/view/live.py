@@ -120,9 +120,13 @@ class TappedDetector:
 
     def detect(self, gray: np.ndarray) -> list[BoxDetection]:
         boxes = self.inner.detect(gray)
-        h, w = np.shape(gray)[:2]
-        # A reference, no copy: the pipeline makes a new array for every frame.
-        self._drone.seen.append(SeenFrame(self._hub.clock(), int(w), int(h), tuple(boxes), gray))
+        try:
+            h, w = np.shape(gray)[:2]
+            # A reference, no copy: the pipeline makes a new array for every frame.
+            seen = SeenFrame(self._hub.clock(), int(w), int(h), tuple(boxes), gray)
+            self._drone.seen.append(seen)
+        except Exception:  # the view's trouble never costs a DETECTION
+            log.exception("live view: a frame could not be kept")
         return boxes
 
     def __getattr__(self, name: str) -> Any:

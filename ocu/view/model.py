@@ -35,7 +35,10 @@ SERIES_WINDOW_S = 15.0
 RATE_WINDOW_S = 2.0
 #: Seconds of frames the latency percentiles are taken over.
 LATENCY_WINDOW_S = 10.0
-#: Seconds of POSE messages the downlink loss is estimated from.
+#: Seconds of POSE messages the downlink loss is estimated from: the share of
+#: the POSEs the drone's clock says it sent (one per POSE_PERIOD_S) that did
+#: not arrive. On a Crazyflie that is the radio's loss; a simulator whose
+#: control loop runs late on a loaded machine also sends fewer.
 LOSS_WINDOW_S = 5.0
 #: At most this many points of a path go to the browser (a 2-minute flight has
 #: 6000 POSEs); the path is thinned evenly, its last point always kept.

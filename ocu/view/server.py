@@ -277,7 +277,7 @@ class ViewServer:
                 t_start=self.source.t_start,
                 t_end=self.source.t_end,
                 has_images=self.source.has_images,
-                folder=str(self.source.folder),
+                folder=self.source.folder.name,
             )
         return out
 

@@ -273,7 +273,7 @@ function drawLink(table, l) {
     ["frames/s dropped (stale)", fmt(l.fps_dropped)],
     ["capture to send p50 / p99", fmt(l.capture_to_send_p50_ms, 1, " ms") + " / " + fmt(l.capture_to_send_p99_ms, 1, " ms")],
     ["arrival to send p50 / p99", fmt(l.arrival_to_send_p50_ms, 1, " ms") + " / " + fmt(l.arrival_to_send_p99_ms, 1, " ms")],
-    ["radio downlink loss (POSE gaps)", l.downlink_loss === null ? "n/a" : (100 * l.downlink_loss).toFixed(1) + " %"],
+    ["POSEs missing (radio loss, or late drone ticks)", l.downlink_loss === null ? "n/a" : (100 * l.downlink_loss).toFixed(1) + " %"],
     ["uplink packets the drone rejected", l.uplink_rejected === null ? "n/a" : String(l.uplink_rejected)],
     ["radio send errors", l.radio_send_errors === null ? "n/a" : String(l.radio_send_errors)],
     ["deck reconnects", l.deck_reconnects === null ? "n/a (not logged)" : String(l.deck_reconnects)],
