@@ -91,6 +91,7 @@ static float pVMax;
 static float pMarginPx;
 static uint8_t pMode;
 static float pClearance;
+static float pFenceX0, pFenceX1, pFenceY0, pFenceY1, pFenceM;
 static float pHeight;
 static uint32_t pPerceptionTimeoutMs;
 static uint32_t pLinkTimeoutMs;
@@ -135,6 +136,11 @@ static void paramsFromConfig(void) {
   pMarginPx = sm.planner.cfg.margin_px;
   pMode = (uint8_t)sm.planner.cfg.mode;
   pClearance = sm.planner.cfg.clearance_m;
+  pFenceX0 = sm.planner.cfg.fence_x_min;
+  pFenceX1 = sm.planner.cfg.fence_x_max;
+  pFenceY0 = sm.planner.cfg.fence_y_min;
+  pFenceY1 = sm.planner.cfg.fence_y_max;
+  pFenceM = sm.planner.cfg.fence_m;
   pHeight = sm.cfg.takeoff_height;
   pPerceptionTimeoutMs = sm.cfg.perception_timeout_ms;
   pLinkTimeoutMs = sm.cfg.link_timeout_ms;
@@ -180,6 +186,11 @@ static void applyParams(void) {
   pcfg.margin_px = pMarginPx;
   pcfg.mode = pMode;
   pcfg.clearance_m = pClearance;
+  pcfg.fence_x_min = pFenceX0;
+  pcfg.fence_x_max = pFenceX1;
+  pcfg.fence_y_min = pFenceY0;
+  pcfg.fence_y_max = pFenceY1;
+  pcfg.fence_m = pFenceM;
   sm_config_t scfg = sm.cfg;
   scfg.takeoff_height = pHeight;
   scfg.perception_timeout_ms = pPerceptionTimeoutMs;
@@ -200,6 +211,11 @@ static void applyParams(void) {
   revertFloat("margin_px", &pMarginPx, sm.planner.cfg.margin_px);
   revertUint8("mode", &pMode, (uint8_t)sm.planner.cfg.mode);
   revertFloat("clearance", &pClearance, sm.planner.cfg.clearance_m);
+  revertFloat("fence_x0", &pFenceX0, sm.planner.cfg.fence_x_min);
+  revertFloat("fence_x1", &pFenceX1, sm.planner.cfg.fence_x_max);
+  revertFloat("fence_y0", &pFenceY0, sm.planner.cfg.fence_y_min);
+  revertFloat("fence_y1", &pFenceY1, sm.planner.cfg.fence_y_max);
+  revertFloat("fence_m", &pFenceM, sm.planner.cfg.fence_m);
   revertFloat("height", &pHeight, sm.cfg.takeoff_height);
   revertUint("perc_to_ms", &pPerceptionTimeoutMs, sm.cfg.perception_timeout_ms);
   revertUint("link_to_ms", &pLinkTimeoutMs, sm.cfg.link_timeout_ms);
@@ -486,6 +502,13 @@ PARAM_ADD_WITH_CALLBACK(PARAM_FLOAT, margin_px, &pMarginPx, onParamChanged)
 PARAM_ADD_WITH_CALLBACK(PARAM_UINT8, mode, &pMode, onParamChanged)
 /* Guard mode: the drone's radius plus a margin kept from obstacles, m. */
 PARAM_ADD_WITH_CALLBACK(PARAM_FLOAT, clearance, &pClearance, onParamChanged)
+/* Guard mode: the flight area, world frame, m (x0 >= x1: no fence, the
+ * default). Headings that would leave it within fence_m are avoided. */
+PARAM_ADD_WITH_CALLBACK(PARAM_FLOAT, fence_x0, &pFenceX0, onParamChanged)
+PARAM_ADD_WITH_CALLBACK(PARAM_FLOAT, fence_x1, &pFenceX1, onParamChanged)
+PARAM_ADD_WITH_CALLBACK(PARAM_FLOAT, fence_y0, &pFenceY0, onParamChanged)
+PARAM_ADD_WITH_CALLBACK(PARAM_FLOAT, fence_y1, &pFenceY1, onParamChanged)
+PARAM_ADD_WITH_CALLBACK(PARAM_FLOAT, fence_m, &pFenceM, onParamChanged)
 /* Flight height of the next takeoff without an explicit height, m. */
 PARAM_ADD_WITH_CALLBACK(PARAM_FLOAT, height, &pHeight, onParamChanged)
 /* Ready without a DETECTION this long: hold position, ms. */

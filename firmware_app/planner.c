@@ -50,6 +50,11 @@ void planner_config_default(planner_config_t *cfg) {
   cfg->memory_ms = 4000;
   cfg->release_ms = 500;
   cfg->forget_frames = 3;
+  cfg->fence_x_min = 0.0f; /* no fence */
+  cfg->fence_x_max = 0.0f;
+  cfg->fence_y_min = 0.0f;
+  cfg->fence_y_max = 0.0f;
+  cfg->fence_m = 0.5f;
 }
 
 static bool in_range(float v, float lo, float hi) { return v >= lo && v <= hi; }
@@ -61,7 +66,12 @@ static int guard_config_check(const planner_config_t *cfg) {
             in_range(cfg->gate_m, 0.0f, 10.0f) &&
             in_range(cfg->k_stop, 0.01f, 100.0f) && cfg->memory_ms >= 1 &&
             cfg->memory_ms <= 600000 && cfg->release_ms <= 60000 &&
-            cfg->forget_frames >= 1 && cfg->forget_frames <= 100;
+            cfg->forget_frames >= 1 && cfg->forget_frames <= 100 &&
+            in_range(cfg->fence_x_min, -1000.0f, 1000.0f) &&
+            in_range(cfg->fence_x_max, -1000.0f, 1000.0f) &&
+            in_range(cfg->fence_y_min, -1000.0f, 1000.0f) &&
+            in_range(cfg->fence_y_max, -1000.0f, 1000.0f) &&
+            in_range(cfg->fence_m, 0.05f, 5.0f);
   for (int i = 0; i < PLANNER_CLASSES; i++) {
     ok = ok && in_range(cfg->class_width[i], 0.01f, 10.0f) &&
          in_range(cfg->class_depth[i], 0.01f, 10.0f) &&
@@ -317,6 +327,8 @@ static float wrap_deg(float a) {
 #define GUARD_SWITCH_DEG 90.0f
 /* A heading swept past an interval's edge goes this far beyond it. */
 #define GUARD_SWEEP_EPS_DEG 0.5f
+/* Speed is capped to stop this short of the fence along the heading, m. */
+#define GUARD_FENCE_STOP_M 0.1f
 
 static uint32_t ms_since(uint32_t now_ms, uint32_t then_ms) {
   /* Wrap-safe; a time stamp from the future counts as now. */
@@ -613,7 +625,7 @@ static int guard_tick(planner_t *p, uint32_t now_ms, float x, float y,
   const float ty = p->waypoints[2 * p->waypoint_index + 1];
   const float goal = atan2f(ty - y, tx - x) * RAD_TO_DEG;
 
-  guard_view_t v[PLANNER_MEMORY_SLOTS];
+  guard_view_t v[PLANNER_MEMORY_SLOTS + 4];
   int n = 0;
   float nearest = INFINITY; /* surface distance of the nearest disc in reach */
   int nearest_i = 0;
@@ -654,6 +666,35 @@ static int guard_tick(planner_t *p, uint32_t now_ms, float x, float y,
     if (dd - d->radius < nearest) {
       nearest = dd - d->radius;
       nearest_i = n - 1;
+    }
+  }
+
+  /* The fence: each wall nearer than the look-ahead blocks the headings that
+   * would reach it within it, an interval about its outward normal. The
+   * look-ahead never exceeds the target's distance, so the straight line to
+   * a target inside the (convex) area is never blocked. A target outside
+   * it, or no fence, leaves the walls out. */
+  float wall_d[4] = {0}, wall_normal[4] = {0};
+  int walls = 0;
+  if (cfg->fence_x_min < cfg->fence_x_max && cfg->fence_y_min < cfg->fence_y_max &&
+      tx >= cfg->fence_x_min && tx <= cfg->fence_x_max && ty >= cfg->fence_y_min &&
+      ty <= cfg->fence_y_max) {
+    const float look = fminf(cfg->fence_m, dist);
+    const float d4[4] = {cfg->fence_x_max - x, y - cfg->fence_y_min, x - cfg->fence_x_min,
+                         cfg->fence_y_max - y};
+    for (int k = 0; k < 4; k++) {
+      wall_d[walls] = d4[k];
+      wall_normal[walls++] = k == 0 ? 0.0f : (k == 1 ? -90.0f : (k == 2 ? 180.0f : 90.0f));
+      if (d4[k] >= look) {
+        continue;
+      }
+      guard_view_t *w = &v[n++];
+      w->bearing = wall_normal[walls - 1];
+      w->half = d4[k] > 0.0f ? acosf(d4[k] / look) * RAD_TO_DEG : 100.0f;
+      w->dist = 0.0f;
+      w->radius = -1.0f; /* a wall: no free run to a disc */
+      w->cx = x;
+      w->cy = y;
     }
   }
 
@@ -698,11 +739,27 @@ static int guard_tick(planner_t *p, uint32_t now_ms, float x, float y,
   const float ux = cosf(yaw), uy = sinf(yaw);
   float run = INFINITY;
   for (int i = 0; i < n; i++) {
+    if (v[i].radius < 0.0f) {
+      continue; /* a wall: below */
+    }
     const float dx = v[i].cx - x, dy = v[i].cy - y;
     const float b = dx * ux + dy * uy;
     const float c2 = v[i].dist * v[i].dist - v[i].radius * v[i].radius;
     if (b > 0.0f && b * b >= c2) {
       run = fminf(run, c2 > 0.0f ? b - sqrtf(b * b - c2) : 0.0f);
+    }
+  }
+  /* Free run to the fence along the current heading, less a stop margin:
+   * (max(d, 0) - stop cos) / cos. Along a wall or away from it the run is
+   * huge or infinite, the same speed either way, so the test on cos decides
+   * nothing (the reference computes it with cos floored at 1e-6). */
+  for (int k = 0; k < walls; k++) {
+    /* cos(yaw - normal) for the normals +x, -y, -x, +y: no trigonometry. */
+    const float c = k == 0 ? ux : (k == 1 ? -uy : (k == 2 ? -ux : uy));
+    if (c > 0.0f) {
+      const float ahead = (wall_d[k] > 0.0f ? wall_d[k] : 0.0f) - GUARD_FENCE_STOP_M * c;
+      const float r = ahead > 0.0f ? ahead / c : 0.0f;
+      run = r < run ? r : run;
     }
   }
   v_d = fminf(cfg->v_max, dist) * fmaxf(0.0f, cosf(error / RAD_TO_DEG));

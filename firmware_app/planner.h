@@ -56,9 +56,19 @@
  *          left) until the bearing has been free for release_ms, or until the
  *          kept side needs 90 deg more sweep than the other. Blocked all round
  *          (overlapping discs), the heading points away from the nearest disc.
+ *  [guard] the fence (optional, off by default): the flight area as a
+ *          rectangle, the room the operator knows. Each wall nearer than
+ *          min(fence_m, distance to target) blocks, as a disc does, the
+ *          headings that would reach it within that look-ahead: an interval
+ *          of acos(distance / look-ahead) about its outward normal (a
+ *          half-plane and more once outside). The look-ahead never exceeds
+ *          the target's distance, so the straight line to a target inside
+ *          the area is never blocked; a target outside it turns the fence
+ *          off for that leg. Without it the sweep round a row of false
+ *          alarms along a wall can lead through the wall.
  *  [guard] speed: min(v_max, distance to target) x max(0, cos(heading error)),
  *          and at most k_stop x the free run along the current heading to a
- *          disc's own radius. A disc filling the view puts the heading beyond
+ *          disc's own radius, or to 0.1 m short of the fence. A disc filling the view puts the heading beyond
  *          90 deg: the drone turns in place towards the free side, no dead
  *          end. Yaw rate: heading error / dt, capped, as in the paper mode.
  *  [guard] outputs: risk 0 .. 1 as the nearest disc's surface comes from
@@ -135,6 +145,10 @@ typedef struct {
   uint32_t memory_ms;  /* a disc not seen for this long is forgotten */
   uint32_t release_ms; /* the target's bearing free this long releases the side */
   uint32_t forget_frames; /* empty frames with a disc in view that drop it */
+  /* The flight area, world frame, m: a heading that would leave it within
+   * fence_m is blocked as a disc's are. fence_x_min >= fence_x_max: none. */
+  float fence_x_min, fence_x_max, fence_y_min, fence_y_max;
+  float fence_m;
 } planner_config_t;
 
 typedef struct {

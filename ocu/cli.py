@@ -626,6 +626,7 @@ def _bench_configs(args: argparse.Namespace) -> list[BenchConfig]:
             margin_px=args.margin_px if planner == "paper" else None,
             planner=planner,
             deck_stall_s=args.deck_stall,
+            fence=not args.no_fence,
         )
         for planner in planners
     ]
@@ -1037,6 +1038,12 @@ def build_parser() -> argparse.ArgumentParser:
         help="one AI-deck outage per flight (any detector), from the first tick the "
         "planner reports risk > 0; its length drawn per scenario and seed uniformly in "
         "MIN-MAX seconds (e.g. 0.5-2; 1-1 for exactly 1 s)",
+    )
+    bn.add_argument(
+        "--no-fence",
+        action="store_true",
+        help="the guard flies without the room as its flight area (by default it keeps "
+        "0.2 m inside the walls: ocu.sim.world.FENCE_INSET_M)",
     )
     bn.add_argument("--format", choices=["raw", "jpeg"], default="raw", help="link timing")
     bn.add_argument("--k-vel", type=float, default=1.5, help="repulsion strength (1.5)")

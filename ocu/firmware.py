@@ -153,6 +153,12 @@ class PlannerConfig:
     memory_ms: int
     release_ms: int
     forget_frames: int
+    # The flight area (m, world): x_min >= x_max means none.
+    fence_x_min: float
+    fence_x_max: float
+    fence_y_min: float
+    fence_y_max: float
+    fence_m: float  # look-ahead: headings reaching the fence within it are blocked
 
     @classmethod
     def default(cls, mode: PlannerMode = PlannerMode.PAPER) -> PlannerConfig:

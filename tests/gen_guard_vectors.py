@@ -748,6 +748,39 @@ def invalid_inputs(seed: int) -> Scenario:
     return sc
 
 
+def fence_side(seed: int) -> Scenario:
+    """A cube a little right of the line, the fence close on the left: the
+    drone starts past the cube on the left, the smaller sweep, and the wall's
+    blocked headings widen as it nears the wall, until its side switches and
+    it passes right."""
+    fence = {"fence_x_min": -1.0, "fence_x_max": 6.0, "fence_y_min": -2.0, "fence_y_max": 0.45}
+    sc = Scenario(
+        "fence_side",
+        [(4.0, 0.0)],
+        fence,
+        seed=seed,
+        must=("fence_blocks", "final_reached"),
+    )
+    sc.fly(60, [Obstacle(2.0, -0.08)], (0.0, 0.0, 0.0), noise_px=0.5)
+    return sc
+
+
+def fence_stop(seed: int) -> Scenario:
+    """Turned towards a wall 0.3 m away with the target along it: the speed
+    is capped to stop short of the wall, and the drone turns along it. A
+    waypoint outside the area leaves the fence out of that leg."""
+    fence = {"fence_x_min": -1.0, "fence_x_max": 3.0, "fence_y_min": -1.0, "fence_y_max": 1.0}
+    sc = Scenario(
+        "fence_stop",
+        [(2.0, 0.9), (3.5, 0.9)],
+        fence,
+        seed=seed,
+        must=("speed_capped_by_fence", "waypoint_reached", "fence_off_target_outside"),
+    )
+    sc.fly(50, [], (0.0, 0.7, 80.0))
+    return sc
+
+
 def field(seed: int) -> Scenario:
     """A seeded field of obstacles between two waypoints."""
     rng = random.Random(seed)
@@ -790,6 +823,8 @@ SCENARIOS = [
     (waypoints_then_done, 18),
     (no_plan, 19),
     (invalid_inputs, 20),
+    (fence_side, 25),
+    (fence_stop, 26),
     (field, 1000),
     (field, 2000),
 ]

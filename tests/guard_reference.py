@@ -48,6 +48,7 @@ TARGET_GAP_M = 0.05
 MIN_RADIUS_M = 0.1
 SWITCH_DEG = 90.0
 SWEEP_EPS_DEG = 0.5
+FENCE_STOP_M = 0.1  # the speed stops this short of the fence
 ASSOCIATION_M = 0.3  # the association gate: 0.3 m + 0.15 x range
 ASSOCIATION_PER_M = 0.15
 MIN_BOX_PX = 1.0
@@ -76,6 +77,11 @@ class GuardConfig:
     memory_ms: int = 4000
     release_ms: int = 500
     forget_frames: int = 3
+    fence_x_min: float = 0.0  # no fence
+    fence_x_max: float = 0.0
+    fence_y_min: float = 0.0
+    fence_y_max: float = 0.0
+    fence_m: float = 0.5
 
     def with_overrides(self, overrides: dict) -> GuardConfig:
         """The planner_config_t fields a scenario sets; paper-only ones ignored."""
@@ -537,6 +543,39 @@ class GuardPlanner:
             surfaces.append(dd - d.radius)
         nearest = min(surfaces, default=math.inf)
 
+        # The fence: a wall nearer than the look-ahead (never beyond the
+        # target) blocks the headings reaching it within it. Walls +x, -y,
+        # -x, +y, as the C orders them.
+        walls: list[tuple[float, float]] = []  # (distance, outward normal deg)
+        fenced = cfg.fence_x_min < cfg.fence_x_max and cfg.fence_y_min < cfg.fence_y_max
+        if fenced:
+            inside = (
+                m.ge(tx, cfg.fence_x_min, "target in the fence")
+                and m.le(tx, cfg.fence_x_max, "target in the fence")
+                and m.ge(ty, cfg.fence_y_min, "target in the fence")
+                and m.le(ty, cfg.fence_y_max, "target in the fence")
+            )
+            if not inside:
+                self.covers.add("fence_off_target_outside")
+            else:
+                look_m = min(cfg.fence_m, dist)
+                for d, normal in (
+                    (cfg.fence_x_max - x, 0.0),
+                    (y - cfg.fence_y_min, -90.0),
+                    (x - cfg.fence_x_min, 180.0),
+                    (cfg.fence_y_max - y, 90.0),
+                ):
+                    walls.append((d, normal))
+                    if not m.lt(d, look_m, "wall within the look-ahead"):
+                        continue
+                    if m.gt(d, 0.0, "inside the fence"):
+                        half = math.acos(d / look_m) * RAD_TO_DEG
+                    else:
+                        half = 100.0
+                        self.covers.add("outside_the_fence")
+                    views.append(View(normal, half, 0.0, -1.0, x, y))
+                    self.covers.add("fence_blocks")
+
         heading = goal
         blocked = False
         for v in views:
@@ -585,11 +624,20 @@ class GuardPlanner:
         ux, uy = math.cos(yaw), math.sin(yaw)
         run = math.inf
         for v in views:
+            if v.radius < 0.0:
+                continue  # a wall: below
             b = (v.cx - x) * ux + (v.cy - y) * uy
             c2 = v.dist * v.dist - v.radius * v.radius
             if m.gt(b, 0.0, "disc ahead") and m.ge(b * b, c2, "heading hits the disc"):
                 run = min(run, b - math.sqrt(b * b - c2) if c2 > 0.0 else 0.0)
+        disc_run = run
+        for d, normal in walls:
+            # Continuous in the heading: no decision where it runs along a wall.
+            c = math.cos((yaw_deg - normal) / RAD_TO_DEG)
+            run = min(run, max(max(d, 0.0) - FENCE_STOP_M * c, 0.0) / max(c, 1e-6))
         v_d = min(cfg.v_max, dist) * max(0.0, math.cos(error / RAD_TO_DEG))
+        if cfg.k_stop * run < v_d and run < disc_run:
+            self.covers.add("speed_capped_by_fence")
         if cfg.k_stop * run < v_d:
             self.covers.add("speed_capped_by_free_run")
         v_d = min(v_d, cfg.k_stop * run)

@@ -292,3 +292,14 @@ def test_summary_has_a_row_per_configuration():
     assert lines[2].startswith("| paper, oracle RAW | 2 | 1 (50 %) | 1 | 0 | 0 | 5.00 |")
     assert lines[3].startswith("| guard, oracle RAW | 1 | 0 (0 %) | 0 | 0 | 1 | - |")
     assert len(lines) == 4  # no row for no records
+
+
+def test_the_fence_is_on_for_the_guard_and_named_when_off() -> None:
+    on = bench.BenchConfig(planner="guard")
+    off = bench.BenchConfig(planner="guard", fence=False)
+    assert on.header()["fence"] is True and off.header()["fence"] is False
+    assert "no fence" in off.condition() and "fence" not in on.condition()
+    assert bench.BenchConfig(planner="paper").header()["fence"] is False
+    job = bench.family_jobs(["wall"], 1)[0]
+    assert bench.run_config(job, off).fence is False
+    assert bench.run_config(job, on).fence is True

@@ -121,7 +121,8 @@ def test_planner_vectors_pass_on_the_emulated_stm32f405_within_the_step_budget(b
     assert "target-test: PASS" in out
     median = _number(r"instructions per planner_step: min \d+ median (\d+) max \d+", out)
     assert 0 < median <= STEP_BUDGET, f"median {median} instructions per planner_step"
-    # The guard mode: its vectors, then the workload with four remembered discs.
+    # The guard mode: its vectors, then the workload with four remembered discs
+    # and two walls of the fence close either side.
     guard = re.search(
         r"replay guard: (\d+) scenarios, (\d+) ticks, (\d+) observations, \d+ poses, "
         r"(\d+) mismatches: PASS",
@@ -136,7 +137,7 @@ def test_planner_vectors_pass_on_the_emulated_stm32f405_within_the_step_budget(b
         out,
     ), out[-3000:]
     for call in ("planner_tick", "planner_observe"):
-        for workload in ("guard vectors", "guard, 4 discs"):
+        for workload in ("guard vectors", "guard, 4 discs, 2 walls"):
             what = f"{call} ({workload})"
             median = _number(
                 rf"instructions per {re.escape(what)}: min \d+ median (\d+) max \d+", out

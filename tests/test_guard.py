@@ -10,6 +10,7 @@ import subprocess
 import sys
 from dataclasses import fields
 
+import numpy as np
 import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
@@ -265,6 +266,10 @@ def test_an_invalid_observation_changes_nothing(cls, box, img):
     if rc != lib.PLANNER_OK:
         assert rc == lib.PLANNER_ERR_INVALID
         assert _state(planner) == before
+    # The C sees floats: judge the values as float32 (a denormal double may
+    # round to 0 and make an inverted box a valid empty one).
+    img = tuple(float(np.float32(v)) for v in img)
+    box = tuple(float(np.float32(v)) for v in box)
     valid_image = all(math.isfinite(v) and v >= 1.0 for v in img)
     valid_box = all(math.isfinite(v) for v in box) and box[2] >= box[0] and box[3] >= box[1]
     if cls == lib.PLANNER_CLASS_NONE:

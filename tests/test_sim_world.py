@@ -266,3 +266,35 @@ def test_loading_a_bad_file_says_what_is_wrong(tmp_path: Path) -> None:
 def test_room_contains() -> None:
     assert ROOM.contains(0, 0) and not ROOM.contains(5.5, 0)
     assert not ROOM.contains(4.95, 0, margin=0.1)
+
+
+def test_the_guard_keeps_to_the_room_less_the_inset_and_the_paper_mode_knows_no_fence() -> None:
+    from ocu.firmware import PlannerConfig, PlannerMode
+    from ocu.sim.world import FENCE_INSET_M, PAPER_ROOM, fence_of, with_fence
+
+    guard = with_fence({"mode": int(PlannerMode.GUARD), "k_vel": 1.5}, PAPER_ROOM)
+    assert guard["fence_x_min"] == pytest.approx(PAPER_ROOM.x_min + FENCE_INSET_M)
+    assert guard["fence_x_max"] == pytest.approx(PAPER_ROOM.x_max - FENCE_INSET_M)
+    assert guard["fence_y_min"] == pytest.approx(PAPER_ROOM.y_min + FENCE_INSET_M)
+    assert guard["fence_y_max"] == pytest.approx(PAPER_ROOM.y_max - FENCE_INSET_M)
+    assert guard["k_vel"] == 1.5
+    PlannerConfig.default().replace(**guard).to_c()  # a valid configuration
+    paper = {"mode": int(PlannerMode.PAPER), "margin_px": 20.0}
+    assert with_fence(paper, PAPER_ROOM) == paper
+    own = {"mode": int(PlannerMode.GUARD), "fence_x_min": 0.0, "fence_x_max": 0.0}
+    assert with_fence(own, PAPER_ROOM) == own  # a fence of its own (here: none) is kept
+    assert fence_of(PAPER_ROOM, 0.0)["fence_x_max"] == PAPER_ROOM.x_max
+
+
+def test_a_fence_config_out_of_range_is_refused() -> None:
+    from ocu.firmware import PlannerConfig, PlannerMode
+
+    base = PlannerConfig.default(PlannerMode.GUARD)
+    for bad in (
+        {"fence_m": 0.0},
+        {"fence_m": 9.0},
+        {"fence_x_min": float("nan")},
+        {"fence_y_max": 1e6},
+    ):
+        with pytest.raises(ValueError, match="invalid planner configuration"):
+            base.replace(**bad).to_c()

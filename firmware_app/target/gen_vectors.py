@@ -44,6 +44,11 @@ CONFIG_FIELDS = (
     ("memory_ms", "uint"),
     ("release_ms", "uint"),
     ("forget_frames", "uint"),
+    ("fence_x_min", "float"),
+    ("fence_x_max", "float"),
+    ("fence_y_min", "float"),
+    ("fence_y_max", "float"),
+    ("fence_m", "float"),
 )
 CONFIG_NAMES = tuple(name for name, _ in CONFIG_FIELDS)
 PAPER_FIELDS = 10  # a positional config lists the paper mode's fields only

@@ -59,7 +59,8 @@ typedef struct {
   X(k_vel) X(alpha) X(beta) X(v_max) X(yaw_rate_max) X(dt) X(margin_px) \
   X(risk_min) X(risk_max) X(target_radius) X(mode) X(focal_px) \
   A(class_width) A(class_depth) A(class_height) X(clearance_m) X(gate_m) \
-  X(k_stop) X(memory_ms) X(release_ms) X(forget_frames)
+  X(k_stop) X(memory_ms) X(release_ms) X(forget_frames) X(fence_x_min) \
+  X(fence_x_max) X(fence_y_min) X(fence_y_max) X(fence_m)
 
 extern const vec_table_t vec_table_paper;
 extern const vec_table_t vec_table_guard;

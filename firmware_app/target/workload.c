@@ -64,6 +64,12 @@ int workload_run(const replay_platform_t *plat, workload_result_t *res) {
   cfg.mode = PLANNER_MODE_GUARD;
   /* The empty frames must not drop the discs the flight keeps in view. */
   cfg.forget_frames = 100;
+  /* A corridor of a fence 0.35 m either side: both walls block headings
+   * every tick, on top of the discs (the second waypoint is outside it). */
+  cfg.fence_x_min = -1.0f;
+  cfg.fence_x_max = 10.0f;
+  cfg.fence_y_min = -0.35f;
+  cfg.fence_y_max = 0.35f;
   planner_init(&planner, &cfg);
   res->ticks = 0;
   res->observations = 0;

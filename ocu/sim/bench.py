@@ -433,6 +433,8 @@ class BenchConfig:
     # uniformly in the range per flight (stall_length); None: no outage.
     deck_stall_s: tuple[float, float] | None = None
     max_time_s: float = 60.0
+    # The guard keeps to the room (ocu.sim.world.with_fence); False: no fence.
+    fence: bool = True
 
     def __post_init__(self) -> None:
         if self.planner not in PLANNERS:
@@ -464,6 +466,8 @@ class BenchConfig:
             parts.append(f"false alarms {100 * e.false_positive_rate:g} %")
         if self.deck_stall_s:
             parts.append(f"deck stall {self.deck_stall_s[0]:g}-{self.deck_stall_s[1]:g} s")
+        if not self.fence and self.planner != "paper":
+            parts.append("no fence")
         return ", ".join(parts)
 
     def header(self) -> dict[str, Any]:
@@ -480,6 +484,7 @@ class BenchConfig:
             "oracle": asdict(self.oracle),
             "deck_stall_s": list(self.deck_stall_s) if self.deck_stall_s else None,
             "max_time_s": self.max_time_s,
+            "fence": self.fence and self.planner != "paper",
         }
 
 
@@ -561,6 +566,7 @@ def run_config(job: Job, cfg: BenchConfig) -> RunConfig:
         oracle=cfg.oracle,
         max_time_s=cfg.max_time_s,
         outage_s=stall_length(job, cfg),
+        fence=cfg.fence,
     )
 
 

@@ -45,6 +45,7 @@ from ocu.onboard import OnboardApp, serve_udp
 from ocu.sim.drone import DroneParams, SimDrone, TruthPose
 from ocu.sim.simdeck import DEFAULT_JPEG_QUALITY, SimDeck
 from ocu.sim.timing import LinkTiming
+from ocu.sim.world import with_fence
 
 log = logging.getLogger(__name__)
 
@@ -110,9 +111,14 @@ class SimConfig:
         self.planner_config()  # unknown or out-of-range overrides fail here, not mid-run
         self.sm_config()
 
+    def planner_overrides(self) -> dict[str, Any]:
+        """``planner`` as the drone gets it: with the room's fence for the
+        guard (ocu.sim.world.with_fence) unless ``planner`` sets one."""
+        return with_fence(self.planner, self.scenario.room)
+
     def planner_config(self) -> PlannerConfig:
         try:
-            cfg = PlannerConfig.default().replace(**self.planner)
+            cfg = PlannerConfig.default().replace(**self.planner_overrides())
         except TypeError as exc:
             raise ValueError(f"SimConfig.planner: {exc}") from None
         cfg.to_c()  # the C's own bounds check

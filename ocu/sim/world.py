@@ -25,7 +25,7 @@ from __future__ import annotations
 
 import json
 import math
-from collections.abc import Iterable
+from collections.abc import Iterable, Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -312,6 +312,36 @@ class Room:
 
     def contains_footprint(self, fp: Footprint) -> bool:
         return all(self.contains(float(x), float(y)) for x, y in fp.corners())
+
+
+#: The flight area the guard planner keeps to in simulation: the room less
+#: this much on every side, m: the drone's radius and what its position
+#: estimate drifts in a flight (about 0.1 m in the benchmark's flights). On a
+#: real drone the operator gives the area (``nanonav.fence_*`` PARAMs).
+FENCE_INSET_M = 0.2
+FENCE_FIELDS = ("fence_x_min", "fence_x_max", "fence_y_min", "fence_y_max")
+
+
+def fence_of(room: Room, inset: float = FENCE_INSET_M) -> dict[str, float]:
+    """planner_config_t's fence fields for ``room`` less ``inset`` each side."""
+    return {
+        "fence_x_min": room.x_min + inset,
+        "fence_x_max": room.x_max - inset,
+        "fence_y_min": room.y_min + inset,
+        "fence_y_max": room.y_max - inset,
+    }
+
+
+def with_fence(overrides: Mapping[str, Any], room: Room) -> dict[str, Any]:
+    """PlannerConfig ``overrides`` plus the room's fence (``fence_of``) when
+    they choose the guard mode and set no fence of their own; the paper mode
+    knows no fence, and is left as it is."""
+    from ocu.firmware import PlannerMode
+
+    out = dict(overrides)
+    if out.get("mode") == PlannerMode.GUARD and not any(k in out for k in FENCE_FIELDS):
+        out.update(fence_of(room))
+    return out
 
 
 @dataclass(frozen=True)

@@ -44,6 +44,11 @@ PARAMS_FROM_PLANNER = {
     "v_max": "v_max",
     "mode": "mode",
     "clearance_m": "clearance",
+    "fence_x_min": "fence_x0",
+    "fence_x_max": "fence_x1",
+    "fence_y_min": "fence_y0",
+    "fence_y_max": "fence_y1",
+    "fence_m": "fence_m",
 }
 CACHE_DIR = Path(__file__).resolve().parents[3] / "build" / "fil" / "cflib-cache"
 

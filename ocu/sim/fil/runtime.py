@@ -202,7 +202,7 @@ class FilBackend:
         self.boot_starts = 0  # cf2 starts the boot took (1 = no restart)
         self.client: FirmwareClient | None = None
         if firmware_client:
-            fields = config.planner.items()
+            fields = config.planner_overrides().items()
             params = {PARAMS_FROM_PLANNER[k]: v for k, v in fields if k in PARAMS_FROM_PLANNER}
             self.client = FirmwareClient("", self.run_dir / "firmware_log.csv", params)
         elif config.planner:
