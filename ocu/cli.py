@@ -362,6 +362,12 @@ async def _serving(server: Any, command: str, coro: Coroutine[Any, Any, T]) -> T
         coro.close()
         raise
     print(f"nanonav {command}: live view at {url}", flush=True)
+    if server.control:
+        print(
+            f"nanonav {command}: each mission waits for the operator's takeoff and start on "
+            "that page; its EMERGENCY button (or Esc) cuts the motors",
+            flush=True,
+        )
     try:
         return await coro
     finally:

@@ -224,6 +224,15 @@ class LiveHub:
         return [d.info for d in self.drones.values()]
 
     def _live_counters(self, d: LiveDrone) -> dict[str, Any]:
+        """The counters of the deck, the downlink and the pipeline. Read from
+        the view's thread while the loop changes them: a read that meets a
+        reconnection mid-way leaves the counters out of this state only."""
+        try:
+            return self._read_counters(d)
+        except (AttributeError, RuntimeError, TypeError):
+            return {}
+
+    def _read_counters(self, d: LiveDrone) -> dict[str, Any]:
         out: dict[str, Any] = {}
         if d.deck is not None:
             stats = d.deck.stats

@@ -130,7 +130,7 @@ function onState(msg) {
     const st = el(p.node, ".state");
     st.textContent = d.state || "-";
     st.dataset.state = d.state || "";
-    el(p.node, ".waypoint").textContent = d.waypoint_index === null ? "" : "waypoint " + d.waypoint_index + " of " + d.top.waypoints.length;
+    el(p.node, ".waypoint").textContent = d.waypoint_index === null ? "" : "to waypoint " + (d.waypoint_index + 1) + " of " + d.top.waypoints.length;
     drawCamera(p, d);
     drawTop(el(p.node, "canvas.top"), d.top);
     drawCharts(p, d);
@@ -175,8 +175,9 @@ function drawCamera(p, d) {
       ctx.font = "bold 16px sans-serif";
       const w = ctx.measureText(text).width + 8;
       const y = Math.max(b.ym * sy - 20, 0);
-      ctx.fillStyle = "#0f0"; ctx.fillRect(b.xm * sx, y, w, 20);
-      ctx.fillStyle = "#000"; ctx.fillText(text, b.xm * sx + 4, y + 15);
+      const x = Math.max(Math.min(b.xm * sx, cv.width - w), 0);  // the label stays in view
+      ctx.fillStyle = "#0f0"; ctx.fillRect(x, y, w, 20);
+      ctx.fillStyle = "#000"; ctx.fillText(text, x + 4, y + 15);
     }
     cv.dataset.frameSeq = String(f.seq);
     cv.dataset.boxes = String(f.candidates.length);
@@ -279,15 +280,17 @@ function drawLink(table, l) {
     ["deck reconnects", l.deck_reconnects === null ? "n/a (not logged)" : String(l.deck_reconnects)],
     ["since last POSE", fmt(l.since_pose_s, 2, " s")],
   ];
-  table.innerHTML = "";
-  for (const [k, v] of rows) {
-    const tr = table.insertRow();
-    tr.insertCell().textContent = k;
-    tr.insertCell().textContent = v;
+  if (table.rows.length !== rows.length) {  // built once; then only changed text is set
+    table.innerHTML = "";
+    for (const [k] of rows) { const tr = table.insertRow(); tr.insertCell().textContent = k; tr.insertCell(); }
   }
+  rows.forEach(([, v], i) => { const cell = table.rows[i].cells[1]; if (cell.textContent !== v) cell.textContent = v; });
 }
 
 function drawEvents(ol, events) {
+  const key = events.length ? events.length + ":" + events[events.length - 1].message + ":" + Math.round(events[events.length - 1].t) : "";
+  if (ol.dataset.key === key) return;  // redrawn when an event comes, or each second
+  ol.dataset.key = key;
   ol.innerHTML = "";
   for (const e of events.slice().reverse()) {
     const li = document.createElement("li");
