@@ -23,7 +23,9 @@ from __future__ import annotations
 import argparse
 import asyncio
 import contextlib
+import os
 import shutil
+import signal
 import statistics
 import subprocess
 import sys
@@ -96,7 +98,7 @@ def browsers(url: str, kind: str) -> list[subprocess.Popen[bytes]]:
     """Two browsers on url (None: Chromium on a blank page, the control)."""
     if kind == "ws":
         ws_url = url.replace("http://", "ws://") + "ws"
-        return [subprocess.Popen([sys.executable, "-c", WS_CLIENT, ws_url])]
+        return [subprocess.Popen([sys.executable, "-c", WS_CLIENT, ws_url], start_new_session=True)]
     chromium = shutil.which("chromium") or "chromium"
     return [
         subprocess.Popen(
@@ -112,9 +114,21 @@ def browsers(url: str, kind: str) -> list[subprocess.Popen[bytes]]:
             ],
             stdout=subprocess.DEVNULL,
             stderr=subprocess.DEVNULL,
+            # Debian's chromium is a shell script that starts the browser: a
+            # session of its own lets stop() end the browser with the script.
+            start_new_session=True,
         )
         for _ in range(2)
     ]
+
+
+def stop(procs: list[subprocess.Popen[bytes]]) -> None:
+    """Ends each browser started here and everything it started."""
+    for p in procs:
+        with contextlib.suppress(ProcessLookupError):
+            os.killpg(p.pid, signal.SIGTERM)
+    for p in procs:
+        p.wait(timeout=10)
 
 
 async def run(
@@ -169,10 +183,7 @@ async def run(
     for t in tasks:
         with contextlib.suppress(asyncio.CancelledError):
             await t
-    for p in procs:
-        p.terminate()
-    for p in procs:
-        p.wait(timeout=10)
+    stop(procs)
     await client.close()
     if server is not None:
         await server.stop()
