@@ -816,6 +816,7 @@ def _cmd_fly(args: argparse.Namespace) -> int:
                         deck_timeout=args.deck_timeout,
                         view=hub,
                         operator_gates=args.view_control,
+                        batch=args.batch,
                     ),
                 )
             )
@@ -1179,6 +1180,13 @@ def build_parser() -> argparse.ArgumentParser:
         type=positive_float,
         default=120.0,
         help="seconds from start to the final waypoint before landing anyway (120)",
+    )
+    fly.add_argument(
+        "--batch",
+        action="store_true",
+        help="run the frames that several drones have waiting in one inference call "
+        "(off: on a laptop CPU one call per frame has the lower latency; "
+        "docs/performance.md)",
     )
     fly.add_argument(
         "--deck-timeout",

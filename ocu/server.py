@@ -105,6 +105,7 @@ async def fly(
     deck_timeout: float = DEFAULT_DECK_TIMEOUT_S,
     view: LiveHub | None = None,
     operator_gates: bool = False,
+    batch: bool = False,
 ) -> FlightReport:
     """Flies every drone's mission at once; each lands on its own failure.
 
@@ -114,14 +115,20 @@ async def fly(
     ``view``: the live view's hub (ocu.view.live), fed from the run log (so it
     needs ``runlog``) and from each drone's detector, deck and downlink.
     ``operator_gates``: each mission waits for the operator's takeoff and
-    start (the live view's controls)."""
+    start (the live view's controls). ``batch``: the drones' frames that wait
+    together share one inference call (``ocu.detector.batching_for``)."""
     if view is not None:
         if runlog is None:
             raise ValueError("the live view follows the run log: fly(view=...) needs runlog")
         runlog.add_listener(view.on_record)
     report = FlightReport(folder=runlog.folder if runlog else None)
-    # Several drones share one inference call when their frames wait together.
-    detector = batching_for(detector, len(drones))
+    if batch:
+        # Several drones share one inference call when their frames wait
+        # together. Off by default: on a 2-core CPU a batch of n costs about n
+        # single calls, and every frame in it waits for the whole batch
+        # (docs/performance.md: release-to-send p99 55 ms batched, 37 ms not,
+        # 8 decks at 8 frames/s); a GPU provider is where it pays.
+        detector = batching_for(detector, len(drones))
     executor = concurrent.futures.ThreadPoolExecutor(
         max_workers=max(len(drones), 1), thread_name_prefix="detector"
     )
