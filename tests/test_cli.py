@@ -167,13 +167,17 @@ async def test_sigterm_lands_the_drone_and_writes_the_summary(tmp_path):
     """`kill` of `nanonav fly` is an operator stop: the drone lands, the run
     folder is complete, the exit status is 128 + SIGTERM."""
     import asyncio
+    import dataclasses
     import json
 
     from ocu.firmware import State
     from ocu.sim.runtime import SimConfig, SimRuntime
     from ocu.sim.world import paper_scenario
 
-    runtime = SimRuntime(SimConfig(scenario=paper_scenario(), deck_port=0, radio_port=0))
+    # The paper's room without its obstacle: a loaded machine may take a while to
+    # deliver the signal, and the drone must still be flying (not crashed) when it does.
+    clear = dataclasses.replace(paper_scenario(), obstacles=()).validate()
+    runtime = SimRuntime(SimConfig(scenario=clear, deck_port=0, radio_port=0))
     async with runtime:
         host, port = runtime.deck_address
         proc = await asyncio.create_subprocess_exec(
