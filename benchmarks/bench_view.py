@@ -11,11 +11,13 @@ radio link, with telemetry to a run folder; POSE (50 Hz) and PLAN (25 Hz)
 records are logged beside, as a drone's downlink would, so the view's state is
 a flight's. The browsers are real headless Chromium processes (--clients
 chromium, the default where it is installed) or WebSocket clients in another
-process that read and parse every state (--clients ws). The conditions
-alternate run by run; the figures are medians over the runs.
+process that read and parse every state (--clients ws). A last condition
+turns off the view's frame synchronisation (a state pushed on its own clock
+rather than just after a DETECTION has gone out) to show what it is worth.
+The conditions alternate run by run; the figures are medians over the runs.
 
 Run: .venv/bin/python benchmarks/bench_view.py [--seconds 10] [--runs 3]
-     [--clients chromium|ws] [--rate 10]
+     [--clients chromium|ws] [--rate 10] [--fps 30]
 """
 
 from __future__ import annotations
@@ -50,7 +52,14 @@ BOXES = [
     BoxDetection(2, 0.9, 100.0, 60.0, 220.0, 200.0),
     BoxDetection(0, 0.6, 20.0, 120.0, 60.0, 160.0),
 ]
-CONDITIONS = ("no view", "no view, 2 idle browsers", "view, no browser", "view, 2 browsers")
+UNSYNC = "view, 2 browsers, ticks not frame-synced"
+CONDITIONS = (
+    "no view",
+    "no view, 2 idle browsers",
+    "view, no browser",
+    "view, 2 browsers",
+    UNSYNC,
+)
 
 WS_CLIENT = """
 import asyncio, json, sys
@@ -132,9 +141,9 @@ def stop(procs: list[subprocess.Popen[bytes]]) -> None:
 
 
 async def run(
-    condition: str, seconds: float, folder: Path, clients: str, rate_hz: float
+    condition: str, seconds: float, folder: Path, clients: str, rate_hz: float, fps: float
 ) -> dict[str, float]:
-    streamer = FrameStreamer(frames(), fps=30.0)
+    streamer = FrameStreamer(frames(), fps=fps)
     await streamer.start()
     ocu, drone = MemoryLink.pair()
     await ocu.open()
@@ -148,7 +157,7 @@ async def run(
         hub.add_drone(DroneInfo(0, "drone 0 (bench)", "paper", 20.0, ((4.0, 0.0),)))
         runlog.add_listener(hub.on_record)
         detector = hub.tap(0, detector)
-        server = ViewServer(hub, "127.0.0.1", 0, rate_hz=rate_hz)
+        server = ViewServer(hub, "127.0.0.1", 0, rate_hz=rate_hz, frame_sync=condition != UNSYNC)
         url = await server.start()
     pipeline = DronePipeline(detector, ocu, runlog=runlog)
     # As in flight (DroneSpec.confirm_frames): no wait for the next packet.
@@ -167,7 +176,7 @@ async def run(
             }
         procs = browsers("", clients)
         await asyncio.sleep(3.0)  # started and idle
-    if server is not None and condition.endswith("browsers"):
+    if server is not None and "2 browsers" in condition:
         procs = browsers(url, clients)
         deadline = time.monotonic() + 20.0  # until both are attached
         while len(server.clients) < 2 and time.monotonic() < deadline:
@@ -204,32 +213,46 @@ async def run(
 
 
 def main() -> int:
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--seconds", type=float, default=10.0)
-    parser.add_argument("--runs", type=int, default=3)
+    parser = argparse.ArgumentParser(
+        description="Live-view benchmark: the OCU's arrival-to-send latency per frame "
+        "without the view, with it and no browser, and with two browsers attached "
+        "(figures, no assertions; see the module docstring)."
+    )
+    parser.add_argument("--seconds", type=float, default=10.0, help="length of each run, s (10)")
+    parser.add_argument(
+        "--runs", type=int, default=3, help="runs per condition, alternating (3); medians"
+    )
     parser.add_argument(
         "--clients",
         choices=["chromium", "ws"],
         default="chromium" if shutil.which("chromium") else "ws",
+        help="the browsers: headless Chromium showing the page (the default where "
+        "installed) or WebSocket clients in another process that parse every state",
     )
     parser.add_argument(
-        "--rate", type=float, default=DEFAULT_RATE_HZ, help="states per second to each browser"
+        "--rate",
+        type=float,
+        default=DEFAULT_RATE_HZ,
+        help=f"states per second to each browser ({DEFAULT_RATE_HZ:g}, the view's default)",
     )
+    parser.add_argument("--fps", type=float, default=30.0, help="the deck's frames per second (30)")
     args = parser.parse_args()
     print(f"machine: {describe()}")
     print(
-        f"browsers: {args.clients}, {args.rate:g} states/s; {args.runs} runs of "
-        f"{args.seconds:g} s per condition"
+        f"browsers: {args.clients}, {args.rate:g} states/s, {args.fps:g} frames/s; "
+        f"{args.runs} runs of {args.seconds:g} s per condition"
     )
     results: dict[str, list[dict[str, float]]] = {c: [] for c in CONDITIONS}
     for i in range(args.runs):
         order = CONDITIONS if i % 2 == 0 else tuple(reversed(CONDITIONS))
         for condition in order:
             with tempfile.TemporaryDirectory() as tmp:
-                r = asyncio.run(run(condition, args.seconds, Path(tmp), args.clients, args.rate))
+                r = asyncio.run(
+                    run(condition, args.seconds, Path(tmp), args.clients, args.rate, args.fps)
+                )
             results[condition].append(r)
             print(
-                f"  run {i + 1} {condition:18s} p50 {r['p50']:.3f} ms  p99 {r['p99']:.3f} ms  "
+                f"  run {i + 1} {condition:40s} p50 {r['p50']:.3f} ms  p99 {r['p99']:.3f} ms  "
                 f"({r['frames']} frames, {r['attached']} browsers, {r['states']} states sent)",
                 flush=True,
             )
@@ -240,7 +263,7 @@ def main() -> int:
             continue  # the idle-browser control is Chromium's
         p50 = statistics.median(r["p50"] for r in results[condition])
         p99 = statistics.median(r["p99"] for r in results[condition])
-        print(f"  {condition:18s} p50 {p50:.3f} ms  p99 {p99:.3f} ms  (p99 {p99 - base:+.3f} ms)")
+        print(f"  {condition:40s} p50 {p50:.3f} ms  p99 {p99:.3f} ms  (p99 {p99 - base:+.3f} ms)")
     return 0
 
 

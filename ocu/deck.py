@@ -622,7 +622,9 @@ class SingleClientServer:
             logger.exception("%s: serving client %d failed", type(self).__name__, index)
         finally:
             writer.close()
-            with contextlib.suppress(Exception):
+            # A second cancel (close() while the socket drains) ends the handler
+            # here too: asyncio would log a cancelled connection callback.
+            with contextlib.suppress(Exception, asyncio.CancelledError):
                 await writer.wait_closed()
             self._tasks.discard(task)
 

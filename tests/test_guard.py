@@ -268,8 +268,9 @@ def test_an_invalid_observation_changes_nothing(cls, box, img):
         assert _state(planner) == before
     # The C sees floats: judge the values as float32 (a denormal double may
     # round to 0 and make an inverted box a valid empty one).
-    img = tuple(float(np.float32(v)) for v in img)
-    box = tuple(float(np.float32(v)) for v in box)
+    with np.errstate(over="ignore"):  # beyond float32's range is inf, as in the C
+        img = tuple(float(np.float32(v)) for v in img)
+        box = tuple(float(np.float32(v)) for v in box)
     valid_image = all(math.isfinite(v) and v >= 1.0 for v in img)
     valid_box = all(math.isfinite(v) for v in box) and box[2] >= box[0] and box[3] >= box[1]
     if cls == lib.PLANNER_CLASS_NONE:

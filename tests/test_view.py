@@ -379,6 +379,38 @@ async def test_a_browser_that_reads_gets_the_states_at_the_rate_and_stays(tmp_pa
         runlog.close()
 
 
+async def test_a_live_tick_waits_for_the_next_detection_sent(tmp_path):
+    """The state goes out just after a DETECTION (so the browsers render in the
+    gap between frames): a frame sent wakes the tick, a frame dropped does not,
+    and without frames the tick goes at its deadline."""
+    hub, runlog = live_hub(tmp_path)
+    server = ViewServer(hub, "127.0.0.1", 0, rate_hz=10.0)
+    await server.start()
+    try:
+        loop = asyncio.get_running_loop()
+
+        def frame(seq: int, sent: bool) -> None:
+            t = time.monotonic()
+            runlog.frame(
+                FrameRecord(0, seq, arrival=t, delivered=t, infer_done=t, sent=t if sent else None)
+            )
+
+        t0 = time.monotonic()
+        await server._after_next_frame(0.2)  # no frame: the deadline
+        assert time.monotonic() - t0 >= 0.19
+
+        loop.call_later(0.1, frame, 1, False)  # dropped, never sent
+        loop.call_later(0.3, frame, 2, True)
+        t0 = time.monotonic()
+        await server._after_next_frame(30.0)
+        waited = time.monotonic() - t0
+        assert 0.29 <= waited < 20.0
+    finally:
+        await server.stop()
+        runlog.close()
+    assert hub._frame_listeners == []  # the server let go of the hub
+
+
 # -- recording and replay ------------------------------------------------------------
 
 

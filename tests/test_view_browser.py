@@ -161,7 +161,7 @@ async def test_the_page_shows_the_frame_its_box_and_ready_live_and_in_replay(tmp
             for f in replay.drones[0].processed
             if f.detection is not None and f.infer_done is not None
         ]
-        at = min(sent, key=lambda t: abs(t - 3.0)) + 0.05
+        at = round(min(sent, key=lambda t: abs(t - 3.0)) + 0.05, 2)  # as the URL says it
         replay_ready.set_result(await replay_server.start() + f"?t={at:.2f}")
         seen = await asyncio.wait_for(watcher, 60)
     finally:
@@ -176,7 +176,9 @@ async def test_the_page_shows_the_frame_its_box_and_ready_live_and_in_replay(tmp
     assert live["green"] > 200, live  # the box is drawn...
     assert live["bright"] > 20, live  # ...over a camera frame, not a black canvas
     replay = seen["replay"]
-    assert replay["green"] > 200 and replay["text"].startswith(f"{at:.1f} /"), replay
+    assert replay["green"] > 200, replay
+    # The page shows the time to a tenth: 3.15 may read 3.1 or 3.2.
+    assert abs(float(replay["text"].split(" /")[0]) - at) <= 0.051, replay
     assert (result.folder / "frames" / "index.jsonl").is_file()
 
 

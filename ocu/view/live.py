@@ -19,6 +19,7 @@ browser is connected.
 from __future__ import annotations
 
 import collections
+import contextlib
 import logging
 import time
 from collections.abc import Callable, Sequence
@@ -148,6 +149,7 @@ class LiveHub:
         self.clock = clock
         self.frame_sink = frame_sink
         self.drones: dict[int, LiveDrone] = {}
+        self._frame_listeners: list[Callable[[], None]] = []
         self._worlds: dict[int, tuple[list[list[tuple[float, float]]], Any]] = {}
 
     # -- what the OCU calls
@@ -209,6 +211,9 @@ class LiveHub:
                     drone.version += 1
                     if self.frame_sink is not None:
                         self.frame_sink(seen, record)
+            if record.sent is not None:
+                for listener in tuple(self._frame_listeners):
+                    listener()
         elif file == POSE_FILE:
             drone.poses.append(record)
             if drone.truth_source is not None and now - drone.last_truth_t >= TRUTH_PERIOD_S:
@@ -219,6 +224,15 @@ class LiveHub:
             drone.plans.append(record)
 
     # -- what the view calls
+
+    def add_frame_listener(self, listener: Callable[[], None]) -> None:
+        """``listener()`` after each DETECTION the OCU has sent, from the
+        thread that logs it: O(1), it must not block."""
+        self._frame_listeners.append(listener)
+
+    def remove_frame_listener(self, listener: Callable[[], None]) -> None:
+        with contextlib.suppress(ValueError):
+            self._frame_listeners.remove(listener)
 
     def infos(self) -> list[DroneInfo]:
         return [d.info for d in self.drones.values()]

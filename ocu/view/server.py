@@ -32,6 +32,7 @@ import hmac
 import json
 import logging
 import secrets
+import threading
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -62,6 +63,9 @@ DEFAULT_RATE_HZ = 10.0
 SEND_TIMEOUT_S = 3.0
 #: Messages a browser may send us, bytes: a command or a seek is under 100.
 MAX_INCOMING_BYTES = 4096
+#: How long, as a fraction of the period, a live tick waits for the next
+#: DETECTION to go out before it pushes the state (ViewServer._after_next_frame).
+FRAME_SYNC_WAIT = 0.5
 #: Browsers at once; more are refused (503) rather than slowing the others.
 MAX_CLIENTS = 8
 TOKEN_COOKIE = "nanonav_view_token"
@@ -121,6 +125,7 @@ class ViewServer:
         token: str | None = None,
         rate_hz: float = DEFAULT_RATE_HZ,
         send_timeout_s: float = SEND_TIMEOUT_S,
+        frame_sync: bool = True,
     ) -> None:
         if rate_hz <= 0:
             raise ValueError("rate_hz must be > 0")
@@ -134,6 +139,9 @@ class ViewServer:
         self.token = token or secrets.token_urlsafe(24)
         self.period_s = 1.0 / rate_hz
         self.send_timeout_s = send_timeout_s
+        # Live ticks wait for the next DETECTION sent (_after_next_frame);
+        # off only to measure what that is worth (benchmarks/bench_view.py).
+        self.frame_sync = frame_sync
         self.stats = ServerStats()
         self.clients: set[_Client] = set()
         self._runner: web.AppRunner | None = None
@@ -141,6 +149,9 @@ class ViewServer:
         # One thread builds the states: JSON and JPEG never run on the loop.
         self._executor = concurrent.futures.ThreadPoolExecutor(1, thread_name_prefix="view")
         self._jpeg_cache: dict[int, tuple[int, bytes]] = {}
+        self._frame_sent: asyncio.Event | None = None  # set after each DETECTION sent
+        self._loop: asyncio.AbstractEventLoop | None = None
+        self._loop_thread: int | None = None
 
     # -- lifecycle
 
@@ -166,9 +177,26 @@ class ViewServer:
 
     async def _on_startup(self, app: web.Application) -> None:
         if self.source.mode == "live":
-            self._ticker = asyncio.get_running_loop().create_task(self._tick_loop())
+            loop = asyncio.get_running_loop()
+            self._loop, self._loop_thread = loop, threading.get_ident()
+            self._frame_sent = asyncio.Event()
+            if hasattr(self.source, "add_frame_listener"):
+                self.source.add_frame_listener(self._on_frame_sent)
+            self._ticker = loop.create_task(self._tick_loop())
+
+    def _on_frame_sent(self) -> None:
+        """A DETECTION has gone out (LiveHub's frame listener)."""
+        event, loop = self._frame_sent, self._loop
+        if event is None or loop is None or loop.is_closed():
+            return
+        if threading.get_ident() == self._loop_thread:
+            event.set()
+        else:
+            loop.call_soon_threadsafe(event.set)
 
     async def _on_shutdown(self, app: web.Application) -> None:
+        if hasattr(self.source, "remove_frame_listener"):
+            self.source.remove_frame_listener(self._on_frame_sent)
         if self._ticker is not None:
             self._ticker.cancel()
             with contextlib.suppress(asyncio.CancelledError):
@@ -359,10 +387,14 @@ class ViewServer:
 
     async def _tick_loop(self) -> None:
         loop = asyncio.get_running_loop()
+        due = loop.time()
         while True:
-            await asyncio.sleep(self.period_s)
+            due = max(due + self.period_s, loop.time())  # no burst after a stall
+            await asyncio.sleep(due - loop.time())
             if not self.clients:
                 continue
+            if self.frame_sync:
+                await self._after_next_frame(FRAME_SYNC_WAIT * self.period_s)
             try:
                 message = await loop.run_in_executor(self._executor, self.build_state, None)
             except Exception:
@@ -373,6 +405,17 @@ class ViewServer:
             self.stats.ticks += 1
             for client in list(self.clients):
                 client.offer(message)
+
+    async def _after_next_frame(self, max_wait_s: float) -> None:
+        """Returns just after the next DETECTION goes out, or after
+        ``max_wait_s`` (telemetry still moves without frames). A state pushed
+        then reaches the browsers, which render it, in the gap before the
+        next frame rather than while the OCU handles it: on a laptop whose
+        cores the browser shares, its rendering is what delays a frame."""
+        assert self._frame_sent is not None
+        self._frame_sent.clear()
+        with contextlib.suppress(asyncio.TimeoutError):  # not TimeoutError on 3.10
+            await asyncio.wait_for(self._frame_sent.wait(), max_wait_s)
 
     # -- WebSocket
 
