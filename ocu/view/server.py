@@ -14,7 +14,9 @@ Each browser gets the latest state only: a message waiting for a browser is
 replaced by the next (and counted as dropped), never queued behind it, and a
 browser that has not taken a message for ``send_timeout_s`` is disconnected.
 The state is built once per tick for every browser, in a worker thread, and
-only while one is connected. Exceptions in the view are logged and end at
+only while one is connected; a live tick goes just after a DETECTION has been
+sent (or half a period late without frames), so that the browsers render
+between frames (docs/performance.md, Live view). Exceptions in the view are logged and end at
 most one browser's connection, never the OCU.
 
 The token: with controls, or bound to an address other than loopback, every
@@ -426,7 +428,11 @@ class ViewServer:
         if len(self.clients) >= MAX_CLIENTS:
             self.stats.refused += 1
             return web.Response(status=503, text=f"503: {MAX_CLIENTS} browsers already watch\n")
-        ws = web.WebSocketResponse(heartbeat=10.0, max_msg_size=MAX_INCOMING_BYTES)
+        # No permessage-deflate: a state is mostly a JPEG in base64, which does
+        # not shrink, and deflating 30 KB ten times a second per browser is CPU
+        # the control path shares (aiohttp also runs it in a task of its own,
+        # whose failure on a closing socket nobody would see).
+        ws = web.WebSocketResponse(heartbeat=10.0, max_msg_size=MAX_INCOMING_BYTES, compress=False)
         await ws.prepare(request)
         client = _Client(ws, request)
         self.clients.add(client)
