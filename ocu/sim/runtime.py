@@ -94,7 +94,10 @@ class SimConfig:
     radio_host: str = DEFAULT_RADIO_HOST
     radio_port: int = DEFAULT_RADIO_PORT  # 0: any free port
     seed: int = 0
-    planner: Mapping[str, float] = field(default_factory=dict)  # PlannerConfig overrides
+    # PlannerConfig overrides of planner_config_default, which is the paper mode;
+    # the app flies the guard unless told otherwise, so the CLI and the demo
+    # always set "mode" (--planner).
+    planner: Mapping[str, float] = field(default_factory=dict)
     sm: Mapping[str, float] = field(default_factory=dict)  # SmConfig overrides
     drone: DroneParams = field(default_factory=DroneParams)
     camera: Any = None  # ocu.sim.camera.CameraConfig; None: its defaults
