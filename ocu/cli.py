@@ -352,6 +352,19 @@ def _view_server(args: argparse.Namespace, hub: Any) -> Any:
     return ViewServer(hub, host, port, control=args.view_control)
 
 
+def _live_view(args: argparse.Namespace, command: str) -> tuple[Any, Any] | None:
+    """A LiveHub and the ViewServer of --view / --view-control (None without
+    them); None, having said why, where aiohttp is missing."""
+    try:
+        from ocu.view.live import LiveHub
+
+        hub = LiveHub()
+        return hub, _view_server(args, hub)
+    except ImportError as exc:
+        print(f"nanonav {command}: the live view needs aiohttp ({exc}): pip install aiohttp")
+        return None
+
+
 async def _serving(server: Any, command: str, coro: Coroutine[Any, Any, T]) -> T:
     """Runs coro with the view served beside it (server None: without)."""
     if server is None:
@@ -402,14 +415,10 @@ def _cmd_demo(args: argparse.Namespace) -> int:
     )
     hub = server = None
     if args.view is not None or args.view_control:
-        try:
-            from ocu.view.live import LiveHub
-
-            hub = LiveHub()
-            server = _view_server(args, hub)
-        except ImportError as exc:
-            print(f"nanonav demo: the live view needs aiohttp ({exc}): pip install aiohttp")
+        view = _live_view(args, "demo")
+        if view is None:
             return 2
+        hub, server = view
     from ocu.view.model import ViewError
 
     try:
@@ -785,16 +794,13 @@ def _cmd_fly(args: argparse.Namespace) -> int:
         return 2
     hub = server = recorder = None
     if args.view is not None or args.view_control or args.record_frames:
-        try:
-            from ocu.view.live import LiveHub
+        view = _live_view(args, "fly")
+        if view is None:
+            return 2
+        hub, server = view
+        if args.record_frames:
             from ocu.view.record import FrameRecorder
 
-            hub = LiveHub()
-            server = _view_server(args, hub)
-        except ImportError as exc:
-            print(f"nanonav fly: the live view needs aiohttp ({exc}): pip install aiohttp")
-            return 2
-        if args.record_frames:
             recorder = FrameRecorder(runlog.folder)
             hub.frame_sink = recorder.offer
     from ocu.view.model import ViewError

@@ -4,48 +4,21 @@ drone's C behind cflib's udp:// driver, the pipeline and mission control."""
 from __future__ import annotations
 
 import asyncio
-import contextlib
 
-import numpy as np
 import pytest
 
 from ocu.cpx import FrameFormat, encode_frame
-from ocu.crtp_udp import CrtpUdpPeer
 from ocu.deck import FrameStreamer
 from ocu.detector import BoxDetection, FakeDetector
-from ocu.firmware import State, StateMachine
+from ocu.firmware import State
 from ocu.mission import MissionTimeouts
-from ocu.onboard import LagAirframe, OnboardApp, serve_udp
 from ocu.server import DroneSpec, fly, parse_host_port, parse_waypoints
 from ocu.telemetry import RunLog, load_jsonl
+from tests.loopback import gray_frames, simulated_drone
 
 pytestmark = [pytest.mark.integration, pytest.mark.timeout(90)]
 
 TIMEOUTS = MissionTimeouts(confirm=3.0, plan=3.0, takeoff=8.0, flight=20.0, landing=10.0)
-
-
-def gray_frames(n: int = 4) -> list[bytes]:
-    rng = np.random.default_rng(1)
-    return [
-        encode_frame(rng.integers(0, 255, (244, 324), dtype=np.uint8), 324, 244, FrameFormat.RAW)
-        for _ in range(n)
-    ]
-
-
-@contextlib.asynccontextmanager
-async def simulated_drone():
-    peer = CrtpUdpPeer()
-    await peer.start("127.0.0.1", 0)
-    app = OnboardApp(StateMachine(), LagAirframe())
-    task = asyncio.get_running_loop().create_task(serve_udp(app, peer))
-    try:
-        yield app, peer
-    finally:
-        task.cancel()
-        with contextlib.suppress(asyncio.CancelledError):
-            await task
-        peer.close()
-        await peer.wait_closed()
 
 
 async def test_flies_a_mission_over_real_sockets(tmp_path):

@@ -7,48 +7,41 @@ import asyncio
 import contextlib
 import time
 
-import numpy as np
 import pytest
 
-from ocu.cpx import FrameFormat, encode_frame
-from ocu.crtp_udp import CrtpUdpPeer
 from ocu.deck import FrameStreamer
 from ocu.detector import FakeDetector
-from ocu.firmware import State, StateMachine
+from ocu.firmware import State
 from ocu.mission import MissionTimeouts
-from ocu.onboard import LagAirframe, OnboardApp, serve_udp
 from ocu.server import DroneSpec, fly
 from ocu.telemetry import RunLog, load_jsonl
 from ocu.view.live import LiveHub
+from tests.loopback import gray_frames, simulated_drone
 
 pytestmark = [pytest.mark.integration, pytest.mark.timeout(60)]
 
 TIMEOUTS = MissionTimeouts(confirm=3.0, plan=3.0, takeoff=8.0, flight=20.0, landing=10.0)
 
 
-def frames() -> list[bytes]:
-    rng = np.random.default_rng(1)
-    return [
-        encode_frame(rng.integers(0, 255, (244, 324), dtype=np.uint8), 324, 244, FrameFormat.RAW)
-        for _ in range(4)
-    ]
-
-
 @contextlib.asynccontextmanager
 async def drone_and_deck():
-    peer = CrtpUdpPeer()
-    await peer.start("127.0.0.1", 0)
-    app = OnboardApp(StateMachine(), LagAirframe())
-    task = asyncio.get_running_loop().create_task(serve_udp(app, peer))
-    try:
-        async with FrameStreamer(frames(), fps=8.0) as deck:
-            yield app, peer, deck
-    finally:
-        task.cancel()
-        with contextlib.suppress(asyncio.CancelledError):
-            await task
-        peer.close()
-        await peer.wait_closed()
+    async with simulated_drone() as (app, peer), FrameStreamer(gray_frames(), fps=8.0) as deck:
+        yield app, peer, deck
+
+
+def start_flight(hub: LiveHub, peer, deck, runlog: RunLog, goal: float, **options):
+    """`fly` to (goal, 0) watched by hub, as a task."""
+    return asyncio.get_running_loop().create_task(
+        fly(
+            [DroneSpec(*deck.address, peer.uri)],
+            FakeDetector([]),
+            [(goal, 0.0)],
+            runlog=runlog,
+            timeouts=TIMEOUTS,
+            view=hub,
+            **options,
+        )
+    )
 
 
 async def until(predicate, timeout: float, what: str) -> None:
@@ -63,17 +56,7 @@ async def test_a_gated_mission_waits_for_takeoff_and_start_then_obeys_emergency(
     hub = LiveHub()
     async with drone_and_deck() as (app, peer, deck):
         with RunLog(tmp_path / "run") as runlog:
-            flight = asyncio.get_running_loop().create_task(
-                fly(
-                    [DroneSpec(*deck.address, peer.uri)],
-                    FakeDetector([]),
-                    [(2.0, 0.0)],
-                    runlog=runlog,
-                    timeouts=TIMEOUTS,
-                    view=hub,
-                    operator_gates=True,
-                )
-            )
+            flight = start_flight(hub, peer, deck, runlog, 2.0, operator_gates=True)
 
             def plan_loaded() -> bool:
                 link = hub.drones[0].link if 0 in hub.drones else None
@@ -108,16 +91,7 @@ async def test_the_operator_stop_lands_an_ungated_mission(tmp_path):
     hub = LiveHub()
     async with drone_and_deck() as (app, peer, deck):
         with RunLog(tmp_path / "run") as runlog:
-            flight = asyncio.get_running_loop().create_task(
-                fly(
-                    [DroneSpec(*deck.address, peer.uri)],
-                    FakeDetector([]),
-                    [(3.0, 0.0)],
-                    runlog=runlog,
-                    timeouts=TIMEOUTS,
-                    view=hub,
-                )
-            )
+            flight = start_flight(hub, peer, deck, runlog, 3.0)
             await until(lambda: app.sm.state == State.READY, 15, "ready")
             # Takeoff and start are the mission's own without gates.
             assert "ignored" in hub.command(0, "takeoff")[0]

@@ -227,6 +227,27 @@ def _iou(a: Sequence[float], b: Sequence[float]) -> float:
     return inter / union if union > 0 else 0.0
 
 
+def _truth_by_image(gt: dict[str, Any]) -> dict[int, list[dict]]:
+    """The non-crowd annotations of each image id."""
+    by_img: dict[int, list[dict]] = {}
+    for a in gt["annotations"]:
+        if not a.get("iscrowd", 0):
+            by_img.setdefault(a["image_id"], []).append(a)
+    return by_img
+
+
+def _top1_by_image(dets: Sequence[dict[str, Any]], threshold: float) -> dict[int, dict]:
+    """Algorithm 1's choice per image id: the most confident detection above
+    ``threshold`` (images without one are absent)."""
+    best: dict[int, dict] = {}
+    for d in dets:
+        if threshold < d["score"] <= 1 and (
+            d["image_id"] not in best or d["score"] > best[d["image_id"]]["score"]
+        ):
+            best[d["image_id"]] = d
+    return best
+
+
 def recall_at_threshold(
     gt: dict[str, Any],
     dets: Sequence[dict[str, Any]],
@@ -237,16 +258,8 @@ def recall_at_threshold(
     ``threshold``. ``recall``: frames with an obstacle whose top-1 hits one
     (IoU >= ``iou``, any class); ``false_alarm``: obstacle-free frames with a
     top-1 at all; ``class_accuracy``: hits whose class is right."""
-    by_img: dict[int, list[dict]] = {}
-    for a in gt["annotations"]:
-        if not a.get("iscrowd", 0):
-            by_img.setdefault(a["image_id"], []).append(a)
-    best: dict[int, dict] = {}
-    for d in dets:
-        if threshold < d["score"] <= 1 and (
-            d["image_id"] not in best or d["score"] > best[d["image_id"]]["score"]
-        ):
-            best[d["image_id"]] = d
+    by_img = _truth_by_image(gt)
+    best = _top1_by_image(dets, threshold)
     pos = hits = right = neg = alarms = 0
     for img in gt["images"]:
         anns = by_img.get(img["id"], [])
@@ -293,16 +306,8 @@ def top1_outcomes(
 ) -> dict[int, tuple[str, dict[str, Any] | None]]:
     """Per image id, what the top-1 above ``threshold`` does (one of
     ``TOP1_OUTCOMES``) and the top-1 itself (None if there is none)."""
-    by_img: dict[int, list[dict]] = {}
-    for a in gt["annotations"]:
-        if not a.get("iscrowd", 0):
-            by_img.setdefault(a["image_id"], []).append(a)
-    best: dict[int, dict] = {}
-    for d in dets:
-        if threshold < d["score"] <= 1 and (
-            d["image_id"] not in best or d["score"] > best[d["image_id"]]["score"]
-        ):
-            best[d["image_id"]] = d
+    by_img = _truth_by_image(gt)
+    best = _top1_by_image(dets, threshold)
     out: dict[int, tuple[str, dict[str, Any] | None]] = {}
     for img in gt["images"]:
         anns = by_img.get(img["id"], [])
