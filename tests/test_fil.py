@@ -435,6 +435,28 @@ async def test_the_paper_scenario_is_flown_to_b_through_the_real_firmware(tmp_pa
     assert (result.folder / "cf2.log").is_file() and (result.folder / "topview.png").is_file()
 
 
+async def test_a_flight_heading_beyond_90_degrees_holds(tmp_path):
+    """Straight ahead at yaw -140 degrees (as after the guard has turned the
+    drone round): the SITL's Kalman filter took the external pose's attitude
+    residual in the wrong frame past 90 degrees and diverged
+    (firmware_app/sitl/patches/0003-mm-pose-residual-order.patch)."""
+    yaw = -140.0
+    a = math.radians(yaw)
+    start = (1.5, 0.5)
+    goal = (start[0] + 2.0 * math.cos(a), start[1] + 2.0 * math.sin(a))
+    scenario = dataclasses.replace(
+        EMPTY, name="heading-140", start=(*start, yaw), waypoints=(goal,)
+    ).validate()
+    result = await run_demo(
+        scenario, None, runs_root=tmp_path, name="fil", firmware=fil_support.cf2_build().exe
+    )
+    o = result.outcome
+    fil_log(f"heading -140 through cf2: completed {result.report.completed}, crash {o.crashed}")
+    assert result.ok, (o, result.report.drones[0].result if result.report.drones else None)
+    resets = (result.folder / "cf2.log").read_text().count("State out of bounds")
+    assert resets <= 1, f"the Kalman filter reset {resets} times (once is the boot's)"
+
+
 async def test_cf2_dies_with_a_killed_parent(tmp_path):
     # SIGKILL of the simulator (no close(), no atexit): cf2 must not be left
     # spinning at a third of a core.
