@@ -89,3 +89,21 @@ def test_a_deck_outage_at_the_worst_moment_holds_then_resumes():
     t = dict((name, ms) for ms, name in reversed(out.events))
     assert 2000 <= t["PERCEPTION_RESUMED"] - t["DECK_OUTAGE"] <= 3200  # outage + delay
     assert out.frames > out.detections_sent  # the frames of the outage never arrived
+
+
+def test_touching_the_rooms_furniture_is_a_crash_not_a_success():
+    """Clutter is no obstacle of the experiment (the oracle does not report
+    it), but a flight through it ends as the real-time simulator's does."""
+    from ocu.firmware import PlannerMode
+    from ocu.sim.bench import classify
+    from ocu.sim.world import Box
+
+    sc = paper_scenario()
+    cabinet = Box(center=(2.0, 0.0, 0.6), size=(0.5, 0.5, 1.2), material="metal", shade=0.6)
+    sc = dataclasses.replace(sc, obstacles=(), distractors=(*sc.distractors, cabinet)).validate()
+    cfg = RunConfig(scenario=sc, planner=(("mode", int(PlannerMode.GUARD)),), max_time_s=20.0)
+    out = run_lockstep(cfg)
+    assert out.collided and out.crashed and out.collision_with is None
+    assert not out.success
+    assert classify(out) == "crash"
+    assert out.min_clearance_m == float("inf")  # clearance is to obstacles only

@@ -581,12 +581,13 @@ def make_detector(choice: str) -> Detector | None:
 
 
 def classify(out: Any) -> str:
-    """success, collision (touched an obstacle), crash (e.g. left the room), or timeout."""
+    """success, collision (touched an obstacle), crash (touched the room's
+    furniture or left the room), or timeout."""
     if out.success:
         return "success"
-    if out.collided:
+    if out.collided and out.collision_with is not None:
         return "collision"
-    if out.crashed:
+    if out.crashed or out.collided:
         return "crash"
     return "timeout"
 

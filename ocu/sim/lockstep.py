@@ -72,7 +72,7 @@ class Outcome:
 
     reached: bool  # the drone's planner reported the final waypoint
     landed: bool
-    collided: bool
+    collided: bool  # touched an obstacle or the room's furniture
     crashed: bool
     # The paper's criterion: the drone reached B (its planner's own test: the
     # onboard estimate within 0.10 m) and landed, without touching anything.
@@ -85,7 +85,7 @@ class Outcome:
     min_clearance_m: float
     frames: int = 0
     detections_sent: int = 0
-    collision_with: int | None = None  # obstacle id
+    collision_with: int | None = None  # obstacle id (None: furniture, or no contact)
     truth_path: list[tuple[float, float]] = field(default_factory=list)
     estimate_path: list[tuple[float, float]] = field(default_factory=list)
     events: list[tuple[int, str]] = field(default_factory=list)
@@ -113,7 +113,10 @@ def run_lockstep(
     app = OnboardApp(sm, drone)
     camera = Camera(cfg.camera, sc, seed=cfg.seed)
     oracle = OracleDetector(errors=cfg.oracle, seed=cfg.seed)
-    footprints = sc.footprints()
+    footprints = sc.footprints()  # what clearance is measured to
+    # The clutter by the walls is no obstacle of the experiment, but touching
+    # it is a crash, as in the real-time simulator (ocu.sim.runtime).
+    solids = footprints + sc.distractor_footprints()
     schedule = FrameSchedule(cfg.link_timing(), seed=cfg.seed)
 
     # Timed deliveries to the drone: (time_ms, order, packet).
@@ -189,7 +192,7 @@ def run_lockstep(
         if cfg.outage_s > 0 and outage is None and app.last is not None and app.last.plan.risk > 0:
             outage = (now_s, now_s + cfg.outage_s)
             events.append((now_ms, "DECK_OUTAGE"))
-        drone.check(footprints, sc.room)
+        drone.check(solids, sc.room)
         min_clear = min(min_clear, drone.clearance(footprints))
         if sm.event_count != seen_events:
             seen_events = sm.event_count
