@@ -132,7 +132,7 @@ arm: $(ARM_OBJ) $(BUILD)/arm/sizes.o $(BUILD)/arm/drone_core.o
 	  $$1 + $$2 }'
 	@$(ARM_NM) -S -t d $(BUILD)/arm/sizes.o | awk '$$4 ~ /^nanonav_sizeof_/ { \
 	  sub(/^nanonav_sizeof_/, "", $$4); \
-	  printf "sizeof(%s) = %d bytes%s\n", $$4, $$2, ($$4 == "sm_t") ? " (budget 1024)" : "" }'
+	  printf "sizeof(%s) = %d bytes%s\n", $$4, $$2, ($$4 == "sm_t") ? " (budget 1152)" : "" }'
 
 # --- the vectors as C tables -------------------------------------------------
 $(BUILD)/gen/planner_vectors.c: $(VECTORS) target/gen_vectors.py | $(BUILD)/gen

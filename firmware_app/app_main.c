@@ -92,6 +92,7 @@ static float pMarginPx;
 static uint8_t pMode;
 static float pClearance;
 static float pFenceX0, pFenceX1, pFenceY0, pFenceY1, pFenceM;
+static float pKeepout[4 * PLANNER_KEEPOUTS]; /* ko<k>_x0, _x1, _y0, _y1 */
 static float pHeight;
 static uint32_t pPerceptionTimeoutMs;
 static uint32_t pLinkTimeoutMs;
@@ -141,10 +142,20 @@ static void paramsFromConfig(void) {
   pFenceY0 = sm.planner.cfg.fence_y_min;
   pFenceY1 = sm.planner.cfg.fence_y_max;
   pFenceM = sm.planner.cfg.fence_m;
+  for (int i = 0; i < 4 * PLANNER_KEEPOUTS; i++) {
+    pKeepout[i] = sm.planner.cfg.keepout[i];
+  }
   pHeight = sm.cfg.takeoff_height;
   pPerceptionTimeoutMs = sm.cfg.perception_timeout_ms;
   pLinkTimeoutMs = sm.cfg.link_timeout_ms;
 }
+
+/* The keep-out PARAMs' names, in pKeepout's order (the PARAM table below). */
+#define KEEPOUT_NAMES(k) "ko" #k "_x0", "ko" #k "_x1", "ko" #k "_y0", "ko" #k "_y1"
+_Static_assert(PLANNER_KEEPOUTS == 8, "KEEPOUT_NAMES and KEEPOUT_PARAMS list 8 boxes");
+static const char *const keepoutNames[4 * PLANNER_KEEPOUTS] = {
+    KEEPOUT_NAMES(0), KEEPOUT_NAMES(1), KEEPOUT_NAMES(2), KEEPOUT_NAMES(3),
+    KEEPOUT_NAMES(4), KEEPOUT_NAMES(5), KEEPOUT_NAMES(6), KEEPOUT_NAMES(7)};
 
 /* Puts a rejected PARAM value back through the param module, which tells a
  * connected cfclient (a direct write would leave it showing the bad value). */
@@ -191,6 +202,9 @@ static void applyParams(void) {
   pcfg.fence_y_min = pFenceY0;
   pcfg.fence_y_max = pFenceY1;
   pcfg.fence_m = pFenceM;
+  for (int i = 0; i < 4 * PLANNER_KEEPOUTS; i++) {
+    pcfg.keepout[i] = pKeepout[i];
+  }
   sm_config_t scfg = sm.cfg;
   scfg.takeoff_height = pHeight;
   scfg.perception_timeout_ms = pPerceptionTimeoutMs;
@@ -216,6 +230,9 @@ static void applyParams(void) {
   revertFloat("fence_y0", &pFenceY0, sm.planner.cfg.fence_y_min);
   revertFloat("fence_y1", &pFenceY1, sm.planner.cfg.fence_y_max);
   revertFloat("fence_m", &pFenceM, sm.planner.cfg.fence_m);
+  for (int i = 0; i < 4 * PLANNER_KEEPOUTS; i++) {
+    revertFloat(keepoutNames[i], &pKeepout[i], sm.planner.cfg.keepout[i]);
+  }
   revertFloat("height", &pHeight, sm.cfg.takeoff_height);
   revertUint("perc_to_ms", &pPerceptionTimeoutMs, sm.cfg.perception_timeout_ms);
   revertUint("link_to_ms", &pLinkTimeoutMs, sm.cfg.link_timeout_ms);
@@ -509,6 +526,21 @@ PARAM_ADD_WITH_CALLBACK(PARAM_FLOAT, fence_x1, &pFenceX1, onParamChanged)
 PARAM_ADD_WITH_CALLBACK(PARAM_FLOAT, fence_y0, &pFenceY0, onParamChanged)
 PARAM_ADD_WITH_CALLBACK(PARAM_FLOAT, fence_y1, &pFenceY1, onParamChanged)
 PARAM_ADD_WITH_CALLBACK(PARAM_FLOAT, fence_m, &pFenceM, onParamChanged)
+/* Guard mode: PLANNER_KEEPOUTS known keep-out boxes (the furniture), world
+ * frame, m, ko<k>_x0 .. _x1 by _y0 .. _y1 (x0 >= x1: unused, the default). */
+#define KEEPOUT_PARAMS(k)                                                          \
+  PARAM_ADD_WITH_CALLBACK(PARAM_FLOAT, ko##k##_x0, &pKeepout[4 * (k)], onParamChanged) \
+  PARAM_ADD_WITH_CALLBACK(PARAM_FLOAT, ko##k##_x1, &pKeepout[4 * (k) + 1], onParamChanged) \
+  PARAM_ADD_WITH_CALLBACK(PARAM_FLOAT, ko##k##_y0, &pKeepout[4 * (k) + 2], onParamChanged) \
+  PARAM_ADD_WITH_CALLBACK(PARAM_FLOAT, ko##k##_y1, &pKeepout[4 * (k) + 3], onParamChanged)
+KEEPOUT_PARAMS(0)
+KEEPOUT_PARAMS(1)
+KEEPOUT_PARAMS(2)
+KEEPOUT_PARAMS(3)
+KEEPOUT_PARAMS(4)
+KEEPOUT_PARAMS(5)
+KEEPOUT_PARAMS(6)
+KEEPOUT_PARAMS(7)
 /* Flight height of the next takeoff without an explicit height, m. */
 PARAM_ADD_WITH_CALLBACK(PARAM_FLOAT, height, &pHeight, onParamChanged)
 /* Ready without a DETECTION this long: hold position, ms. */

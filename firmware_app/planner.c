@@ -12,6 +12,12 @@ static float clampf(float v, float lo, float hi) {
   return v < lo ? lo : (v > hi ? hi : v);
 }
 
+/* fmaxf and fminf are calls into libm on the Cortex-M4 (no VMAXNM): these
+ * compare inline. Like them they ignore a NaN in b (an overflow far beyond
+ * any room can make one), so a running minimum started finite stays so. */
+static float maxf(float a, float b) { return b > a ? b : a; }
+static float minf(float a, float b) { return b < a ? b : a; }
+
 static bool finite_all(const float *v, int n) {
   for (int i = 0; i < n; i++) {
     if (!isfinite(v[i])) {
@@ -55,6 +61,9 @@ void planner_config_default(planner_config_t *cfg) {
   cfg->fence_y_min = 0.0f;
   cfg->fence_y_max = 0.0f;
   cfg->fence_m = 0.5f;
+  for (int i = 0; i < 4 * PLANNER_KEEPOUTS; i++) {
+    cfg->keepout[i] = 0.0f; /* none */
+  }
 }
 
 static bool in_range(float v, float lo, float hi) { return v >= lo && v <= hi; }
@@ -72,6 +81,9 @@ static int guard_config_check(const planner_config_t *cfg) {
             in_range(cfg->fence_y_min, -1000.0f, 1000.0f) &&
             in_range(cfg->fence_y_max, -1000.0f, 1000.0f) &&
             in_range(cfg->fence_m, 0.05f, 5.0f);
+  for (int i = 0; i < 4 * PLANNER_KEEPOUTS; i++) {
+    ok = ok && in_range(cfg->keepout[i], -1000.0f, 1000.0f);
+  }
   for (int i = 0; i < PLANNER_CLASSES; i++) {
     ok = ok && in_range(cfg->class_width[i], 0.01f, 10.0f) &&
          in_range(cfg->class_depth[i], 0.01f, 10.0f) &&
@@ -327,8 +339,18 @@ static float wrap_deg(float a) {
 #define GUARD_SWITCH_DEG 90.0f
 /* A heading swept past an interval's edge goes this far beyond it. */
 #define GUARD_SWEEP_EPS_DEG 0.5f
+/* A box placed this deep inside a keep-out (or beyond the fence) is taken
+ * for the furniture (or the wall), m. A real obstacle stands clear of the
+ * furniture, its centre at least half its width (0.25 m) from it, so outside
+ * a keep-out grown by 0.2 m; it is placed this deep only if misplaced by
+ * 0.15 m or more, and the keep-out covers most of it even then. */
+#define GUARD_KNOWN_INSET_M 0.1f
+#define GUARD_INV_PI 0.31830989f
 /* Speed is capped to stop this short of the fence along the heading, m. */
 #define GUARD_FENCE_STOP_M 0.1f
+/* ... and this short of a disc's own radius (never past its inflated one):
+ * the drone's radius, 0.065 m, and a margin. */
+#define GUARD_DISC_STOP_M 0.1f
 
 static uint32_t ms_since(uint32_t now_ms, uint32_t then_ms) {
   /* Wrap-safe; a time stamp from the future counts as now. */
@@ -392,7 +414,6 @@ static float disc_radius(const planner_config_t *cfg, int cls) {
   const float d = cfg->class_depth[cls];
   return 0.5f * sqrtf(w * w + d * d);
 }
-
 /* Empty frame: a disc well inside the view that is not seen again is a
  * false alarm (or gone) after forget_frames such frames. */
 static void guard_observe_none(planner_t *p, float img_w, const planner_pose_t *cam) {
@@ -425,8 +446,8 @@ static void place(const planner_config_t *cfg, int cls, float xm, float ym,
   const float c = 0.5f * img_w;
   const float width = cfg->class_width[cls];
   /* Boxes are at least a pixel: a degenerate one must not give range 0. */
-  const float bw = fmaxf(xM - xm, 1.0f);
-  const float bh = fmaxf(yM - ym, 1.0f);
+  const float bw = maxf(xM - xm, 1.0f);
+  const float bh = maxf(yM - ym, 1.0f);
   const bool cut_left = xm <= GUARD_EDGE_PX;
   const bool cut_right = xM >= img_w - GUARD_EDGE_PX;
   const bool cut_vertical = ym <= GUARD_EDGE_PX || yM >= img_h - GUARD_EDGE_PX;
@@ -441,9 +462,13 @@ static void place(const planner_config_t *cfg, int cls, float xm, float ym,
   } else if (!cut_left && !cut_right) {
     range = range_w;
   } else {
-    range = fminf(range_w, range_h); /* both cut: both overestimate */
+    range = minf(range_w, range_h); /* both cut: both overestimate */
   }
-  range = clampf(range, 0.05f, 20.0f);
+  /* A pinhole camera sizes things by their depth along the optical axis,
+   * not by their distance: off the axis the distance is depth / cos of the
+   * bearing of what is seen (30 deg off, 15 % further). */
+  const float seen = atanf((c - 0.5f * (xm + xM)) / f);
+  range = clampf(range / cosf(seen), 0.05f, 20.0f);
 
   float bearing; /* deg, + left, of the obstacle's centre */
   const float half_angle = atanf(0.5f * width / range) * RAD_TO_DEG;
@@ -452,9 +477,12 @@ static void place(const planner_config_t *cfg, int cls, float xm, float ym,
   } else if (cut_right && !cut_left) {
     bearing = atanf((c - xm) / f) * RAD_TO_DEG - half_angle;
   } else {
-    bearing = atanf((c - 0.5f * (xm + xM)) / f) * RAD_TO_DEG;
+    bearing = seen * RAD_TO_DEG;
   }
-  const float centre = range + 0.5f * cfg->class_depth[cls];
+  /* The box ranges the obstacle's nearest edge; the centre lies beyond by
+   * half the depth (face-on) to half the diagonal (corner-on): by (width +
+   * depth) / pi on average over the rotations, which no box shows. */
+  const float centre = range + (width + cfg->class_depth[cls]) * GUARD_INV_PI;
   const float heading = (cam->yaw_deg + bearing) / RAD_TO_DEG;
   *ox = cam->x + centre * cosf(heading);
   *oy = cam->y + centre * sinf(heading);
@@ -479,6 +507,26 @@ static int associate(const planner_guard_t *g, float ox, float oy, float gate) {
   return match;
 }
 
+/* Whether the disc (x, y, r) lies wholly where the operator's map already
+ * keeps the drone away: inside a keep-out box (the furniture, which the
+ * detector takes for an obstacle now and then) or beyond the fence (the
+ * walls). Such a disc would only take a slot: a real obstacle there is
+ * avoided anyway, so dropping it is safe whatever it is. */
+static bool known_ground(const planner_config_t *cfg, float x, float y, float r) {
+  if (cfg->fence_x_min < cfg->fence_x_max && cfg->fence_y_min < cfg->fence_y_max &&
+      (x < cfg->fence_x_min - r || x > cfg->fence_x_max + r || y < cfg->fence_y_min - r ||
+       y > cfg->fence_y_max + r)) {
+    return true;
+  }
+  for (int k = 0; k < PLANNER_KEEPOUTS; k++) {
+    const float *b = &cfg->keepout[4 * k];
+    if (x >= b[0] + r && x <= b[1] - r && y >= b[2] + r && y <= b[3] - r) {
+      return true; /* an unused box (x_min >= x_max) holds nothing */
+    }
+  }
+  return false;
+}
+
 static void guard_observe_box(planner_t *p, int cls, float xm, float ym, float xM,
                               float yM, float img_w, float img_h,
                               uint32_t capture_ms, const planner_pose_t *cam) {
@@ -495,7 +543,21 @@ static void guard_observe_box(planner_t *p, int cls, float xm, float ym, float x
     keep = g->discs[match].cls;
     place(cfg, keep, xm, ym, xM, yM, img_w, img_h, cam, &ox, &oy, &range);
   }
+  if (known_ground(cfg, ox, oy, GUARD_KNOWN_INSET_M)) {
+    return; /* furniture or the walls: the map has it already */
+  }
+  /* Cut by a side and by the top or bottom, a box ranges nothing well (the
+   * drone is beside the obstacle, or close to it): it keeps a disc it
+   * matches alive, where it is. */
+  const bool cut_side = xm <= GUARD_EDGE_PX || xM >= img_w - GUARD_EDGE_PX;
+  const bool cut_vertical = ym <= GUARD_EDGE_PX || yM >= img_h - GUARD_EDGE_PX;
   planner_disc_t *d;
+  if (match >= 0 && cut_side && cut_vertical) {
+    d = &g->discs[match];
+    d->seen_ms = capture_ms;
+    d->misses = 0;
+    return;
+  }
   if (match >= 0) {
     d = &g->discs[match];
     d->x += 0.5f * (ox - d->x);
@@ -534,7 +596,7 @@ static void guard_observe_box(planner_t *p, int cls, float xm, float ym, float x
     planner_disc_t *o = &g->discs[i];
     if (o != d && o->active &&
         sqrtf((o->x - d->x) * (o->x - d->x) + (o->y - d->y) * (o->y - d->y)) <
-            fmaxf(d->radius, o->radius)) {
+            maxf(d->radius, o->radius)) {
       o->active = 0;
     }
   }
@@ -625,7 +687,7 @@ static int guard_tick(planner_t *p, uint32_t now_ms, float x, float y,
   const float ty = p->waypoints[2 * p->waypoint_index + 1];
   const float goal = atan2f(ty - y, tx - x) * RAD_TO_DEG;
 
-  guard_view_t v[PLANNER_MEMORY_SLOTS + 4];
+  guard_view_t v[PLANNER_MEMORY_SLOTS + 4 + PLANNER_KEEPOUTS];
   int n = 0;
   float nearest = INFINITY; /* surface distance of the nearest disc in reach */
   int nearest_i = 0;
@@ -651,7 +713,8 @@ static int guard_tick(planner_t *p, uint32_t now_ms, float x, float y,
     guard_view_t *w = &v[n++];
     w->bearing = atan2f(dy, dx) * RAD_TO_DEG;
     w->dist = dd;
-    w->radius = fminf(d->radius, inflated);
+    /* The speed stops short of the disc by the drone's own size. */
+    w->radius = minf(d->radius + GUARD_DISC_STOP_M, inflated);
     w->cx = d->x;
     w->cy = d->y;
     if (dd > inflated) {
@@ -659,7 +722,7 @@ static int guard_tick(planner_t *p, uint32_t now_ms, float x, float y,
     } else {
       /* Inside the inflated disc: the half-plane towards it, and more the
        * deeper in, so the way out also leads away. */
-      const float depth = clampf((inflated - dd) / fmaxf(inflated - w->radius, 1e-3f),
+      const float depth = clampf((inflated - dd) / maxf(inflated - w->radius, 1e-3f),
                                  0.0f, 1.0f);
       w->half = 90.0f + 45.0f * depth;
     }
@@ -669,33 +732,111 @@ static int guard_tick(planner_t *p, uint32_t now_ms, float x, float y,
     }
   }
 
+  /* Half-planes the speed must stop short of: the fence's walls and the
+   * keep-outs, each as its distance (<= 0 beyond it) and unit normal. */
+  float plane_d[4 + PLANNER_KEEPOUTS], plane_nx[4 + PLANNER_KEEPOUTS],
+      plane_ny[4 + PLANNER_KEEPOUTS];
+  int planes = 0;
+  const float look = minf(cfg->fence_m, dist);
+
   /* The fence: each wall nearer than the look-ahead blocks the headings that
    * would reach it within it, an interval about its outward normal. The
    * look-ahead never exceeds the target's distance, so the straight line to
    * a target inside the (convex) area is never blocked. A target outside
    * it, or no fence, leaves the walls out. */
-  float wall_d[4] = {0}, wall_normal[4] = {0};
-  int walls = 0;
+  /* The walls' distances, +x, -y, -x, +y, and outward normals; the
+   * distances infinite without a fence. */
+  static const float nx4[4] = {1.0f, 0.0f, -1.0f, 0.0f};
+  static const float ny4[4] = {0.0f, -1.0f, 0.0f, 1.0f};
+  static const float normal4[4] = {0.0f, -90.0f, 180.0f, 90.0f};
+  float d4[4] = {INFINITY, INFINITY, INFINITY, INFINITY};
   if (cfg->fence_x_min < cfg->fence_x_max && cfg->fence_y_min < cfg->fence_y_max &&
       tx >= cfg->fence_x_min && tx <= cfg->fence_x_max && ty >= cfg->fence_y_min &&
       ty <= cfg->fence_y_max) {
-    const float look = fminf(cfg->fence_m, dist);
-    const float d4[4] = {cfg->fence_x_max - x, y - cfg->fence_y_min, x - cfg->fence_x_min,
-                         cfg->fence_y_max - y};
+    d4[0] = cfg->fence_x_max - x;
+    d4[1] = y - cfg->fence_y_min;
+    d4[2] = x - cfg->fence_x_min;
+    d4[3] = cfg->fence_y_max - y;
     for (int k = 0; k < 4; k++) {
-      wall_d[walls] = d4[k];
-      wall_normal[walls++] = k == 0 ? 0.0f : (k == 1 ? -90.0f : (k == 2 ? 180.0f : 90.0f));
+      plane_d[planes] = d4[k];
+      plane_nx[planes] = nx4[k];
+      plane_ny[planes++] = ny4[k];
       if (d4[k] >= look) {
         continue;
       }
       guard_view_t *w = &v[n++];
-      w->bearing = wall_normal[walls - 1];
+      w->bearing = normal4[k];
       w->half = d4[k] > 0.0f ? acosf(d4[k] / look) * RAD_TO_DEG : 100.0f;
       w->dist = 0.0f;
       w->radius = -1.0f; /* a wall: no free run to a disc */
       w->cx = x;
       w->cy = y;
     }
+  }
+
+  /* The keep-outs: the half-plane touching each at its point nearest the
+   * drone holds the whole box, so blocking what reaches it within the
+   * look-ahead errs on the safe side. From inside, the nearest side's
+   * half-plane, so the way out is free. A target inside a box leaves it out. */
+  /* A box farther (on either axis) than both the look-ahead and the free run
+   * that could cap the speed changes nothing: skipped before the square root. */
+  float no_effect_m = cfg->v_max / cfg->k_stop + GUARD_FENCE_STOP_M;
+  no_effect_m = no_effect_m > look ? no_effect_m : look;
+  for (int k = 0; k < PLANNER_KEEPOUTS; k++) {
+    const float *b = &cfg->keepout[4 * k];
+    /* Plain comparisons, the most likely first: most boxes are far. */
+    if (b[0] - x > no_effect_m || x - b[1] > no_effect_m || b[2] - y > no_effect_m ||
+        y - b[3] > no_effect_m || !(b[0] < b[1] && b[2] < b[3]) ||
+        (tx >= b[0] && tx <= b[1] && ty >= b[2] && ty <= b[3])) {
+      continue;
+    }
+    const float dx = clampf(x, b[0], b[1]) - x;
+    const float dy = clampf(y, b[2], b[3]) - y;
+    float d = sqrtf(dx * dx + dy * dy);
+    float nx, ny, bearing;
+    if (d > 0.0f && (dx == 0.0f || dy == 0.0f)) {
+      /* Beside a side: a wall's normal, and a nearer wall of the fence
+       * with that normal blocks more and stops sooner (a desk against it). */
+      const int wall = dx > 0.0f ? 0 : (dy < 0.0f ? 1 : (dx < 0.0f ? 2 : 3));
+      if (d4[wall] <= d) {
+        continue;
+      }
+      nx = dx / d;
+      ny = dy / d;
+      bearing = normal4[wall];
+    } else if (d > 0.0f) {
+      nx = dx / d;
+      ny = dy / d;
+      bearing = atan2f(dy, dx) * RAD_TO_DEG;
+    } else {
+      /* Inside: the side least deep wins (the first of equals); the normal
+       * points into the box, away from that side. */
+      const float depth4[4] = {x - b[0], b[1] - x, y - b[2], b[3] - y};
+      static const float into_x[4] = {1.0f, -1.0f, 0.0f, 0.0f};
+      static const float into_y[4] = {0.0f, 0.0f, 1.0f, -1.0f};
+      static const float into_deg[4] = {0.0f, 180.0f, 90.0f, -90.0f};
+      int s = 0;
+      for (int j = 1; j < 4; j++) {
+        s = depth4[j] < depth4[s] ? j : s;
+      }
+      d = -depth4[s];
+      nx = into_x[s];
+      ny = into_y[s];
+      bearing = into_deg[s];
+    }
+    plane_d[planes] = d;
+    plane_nx[planes] = nx;
+    plane_ny[planes++] = ny;
+    if (d >= look) {
+      continue;
+    }
+    guard_view_t *w = &v[n++];
+    w->bearing = bearing;
+    w->half = d > 0.0f ? acosf(d / look) * RAD_TO_DEG : 100.0f;
+    w->dist = 0.0f;
+    w->radius = -1.0f; /* a half-plane: no free run to a disc */
+    w->cx = x;
+    w->cy = y;
   }
 
   float heading = goal;
@@ -740,30 +881,31 @@ static int guard_tick(planner_t *p, uint32_t now_ms, float x, float y,
   float run = INFINITY;
   for (int i = 0; i < n; i++) {
     if (v[i].radius < 0.0f) {
-      continue; /* a wall: below */
+      continue; /* a wall or a keep-out: below */
     }
     const float dx = v[i].cx - x, dy = v[i].cy - y;
     const float b = dx * ux + dy * uy;
     const float c2 = v[i].dist * v[i].dist - v[i].radius * v[i].radius;
     if (b > 0.0f && b * b >= c2) {
-      run = fminf(run, c2 > 0.0f ? b - sqrtf(b * b - c2) : 0.0f);
+      run = minf(run, c2 > 0.0f ? b - sqrtf(b * b - c2) : 0.0f);
     }
   }
-  /* Free run to the fence along the current heading, less a stop margin:
-   * (max(d, 0) - stop cos) / cos. Along a wall or away from it the run is
-   * huge or infinite, the same speed either way, so the test on cos decides
-   * nothing (the reference computes it with cos floored at 1e-6). */
-  for (int k = 0; k < walls; k++) {
-    /* cos(yaw - normal) for the normals +x, -y, -x, +y: no trigonometry. */
-    const float c = k == 0 ? ux : (k == 1 ? -uy : (k == 2 ? -ux : uy));
+  /* Free run to the fence's and the keep-outs' half-planes along the current
+   * heading, less a stop margin: (max(d, 0) - stop cos) / cos. Along a plane
+   * or away from it the run is huge or infinite, the same speed either way,
+   * so the test on cos decides nothing (the reference computes it with cos
+   * floored at 1e-6). */
+  for (int k = 0; k < planes; k++) {
+    const float c = ux * plane_nx[k] + uy * plane_ny[k];
     if (c > 0.0f) {
-      const float ahead = (wall_d[k] > 0.0f ? wall_d[k] : 0.0f) - GUARD_FENCE_STOP_M * c;
+      const float ahead = (plane_d[k] > 0.0f ? plane_d[k] : 0.0f) - GUARD_FENCE_STOP_M * c;
       const float r = ahead > 0.0f ? ahead / c : 0.0f;
       run = r < run ? r : run;
     }
   }
-  v_d = fminf(cfg->v_max, dist) * fmaxf(0.0f, cosf(error / RAD_TO_DEG));
-  v_d = fminf(v_d, cfg->k_stop * run);
+  const float align = maxf(0.0f, cosf(error / RAD_TO_DEG));
+  v_d = minf(cfg->v_max, dist) * align * align;
+  v_d = minf(v_d, cfg->k_stop * run);
   yaw_rate = clampf(error / cfg->dt, -cfg->yaw_rate_max, cfg->yaw_rate_max);
   /* The same angle as target_bearing's, without its rotation and atan2f. */
   psi_r = wrap_deg(goal - yaw_deg);

@@ -25,10 +25,18 @@
  *          and when two obstacles make one box; its height does not); from
  *          the width instead when the box touches the image's top or bottom,
  *          and the smaller of the two when it touches both the top or bottom
- *          and a side. A box cut by one side edge is
- *          centred from its visible edge and the class's angular half-width.
- *  [guard] the obstacle is a disc: centre range + depth/2 along the box's
- *          bearing, radius half the footprint's diagonal, placed from the
+ *          and a side. Either is a depth along the camera's axis, which a
+ *          pinhole camera sizes things by: the range is it over cos of the
+ *          bearing of the box's centre (30 deg off the axis, 15 % further).
+ *          A box cut by one side edge is centred from its visible edge and
+ *          the class's angular half-width. A box cut by a side and by the top
+ *          or bottom ranges nothing well (the drone is beside or close to
+ *          the obstacle): it keeps a disc it matches alive, where it is.
+ *  [guard] the obstacle is a disc: centre range + (width + depth) / pi
+ *          along the box's bearing (the box ranges the nearest edge; the
+ *          centre lies half the depth beyond it face-on, half the diagonal
+ *          corner-on, (width + depth) / pi on average over the rotations),
+ *          radius half the footprint's diagonal, placed from the
  *          pose at the frame's capture time (capture_ms, the drone's clock:
  *          the caller subtracts the frame's age), interpolated in a short
  *          pose history (planner_record_pose) - latency compensation.
@@ -66,11 +74,33 @@
  *          the area is never blocked; a target outside it turns the fence
  *          off for that leg. Without it the sweep round a row of false
  *          alarms along a wall can lead through the wall.
- *  [guard] speed: min(v_max, distance to target) x max(0, cos(heading error)),
- *          and at most k_stop x the free run along the current heading to a
- *          disc's own radius, or to 0.1 m short of the fence. A disc filling the view puts the heading beyond
- *          90 deg: the drone turns in place towards the free side, no dead
- *          end. Yaw rate: heading error / dt, capped, as in the paper mode.
+ *  [guard] keep-outs (optional, none by default): up to PLANNER_KEEPOUTS
+ *          axis-aligned boxes the operator knows, such as the furniture
+ *          along the walls, which the detector is not trained to report.
+ *          Each is the half-plane that touches it at its point nearest the
+ *          drone (it holds the whole box, so this errs on the safe side) and
+ *          blocks headings as a wall of the fence does; from inside one, the
+ *          half-plane of its nearest side, so the way out is free. A target
+ *          inside a box turns that box off for the leg. Without them a
+ *          detour round an obstacle leads into a desk the detector does not
+ *          see. A box placed 0.1 m or more inside a keep-out, or beyond the
+ *          fence, is not remembered: it is the furniture (or the wall), which
+ *          the detector takes for an obstacle now and then, and such
+ *          phantoms took the memory's slots from the real obstacles. A real
+ *          obstacle stands clear of the furniture, its centre outside the
+ *          keep-out (grown by 0.2 m); placed that deep it is misplaced by
+ *          0.15 m or more, and the keep-out covers most of it even so.
+ *  [guard] speed: min(v_max, distance to target) x max(0, cos(heading
+ *          error))^2 (squared: the yaw rate is capped, so the drone turns
+ *          most of the way before it speeds up, rather than skid into the
+ *          side of a disc it is turning from), and at most k_stop x the free
+ *          run along the current heading to 0.1 m short of a disc's own
+ *          radius (the drone's size and a margin; never past its inflated
+ *          radius, so a target inside that is still reached), of the fence
+ *          or of a keep-out's half-plane. A disc filling the view puts the
+ *          heading beyond 90 deg: the drone turns in place towards the free
+ *          side, no dead end. Yaw rate: heading error / dt, capped, as in the
+ *          paper mode.
  *  [guard] outputs: risk 0 .. 1 as the nearest disc's surface comes from
  *          2.5 m to 0.5 m, safety = 1 - risk, v_rep = the committed side
  *          (+1 left, -1 right, 0 none), psi_rep = heading - target bearing.
@@ -110,6 +140,8 @@
  * (one every PLANNER_HISTORY_PERIOD_MS: 16 x 40 ms covers 0.64 s, the RAW
  * stream's capture-to-command delay with room to spare). */
 #define PLANNER_MEMORY_SLOTS 6
+/* Guard mode: known keep-out boxes (the room's furniture, the operator's). */
+#define PLANNER_KEEPOUTS 8
 #define PLANNER_HISTORY 16
 #define PLANNER_HISTORY_PERIOD_MS 40
 
@@ -149,6 +181,11 @@ typedef struct {
    * fence_m is blocked as a disc's are. fence_x_min >= fence_x_max: none. */
   float fence_x_min, fence_x_max, fence_y_min, fence_y_max;
   float fence_m;
+  /* Known keep-out boxes, world frame, m, axis-aligned: x_min, x_max, y_min,
+   * y_max per box; a box with x_min >= x_max or y_min >= y_max is unused
+   * (the default). Headings that would reach one within fence_m are blocked
+   * as the fence's are. */
+  float keepout[4 * PLANNER_KEEPOUTS];
 } planner_config_t;
 
 typedef struct {

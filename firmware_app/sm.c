@@ -241,10 +241,16 @@ static bool handle_detection(sm_t *sm, uint32_t now_ms,
    * age, less nothing for the radio (a few ms). */
   const uint32_t capture_ms =
       det->age_ms == NAV_AGE_UNKNOWN ? now_ms : now_ms - det->age_ms;
-  int rc = planner_observe(&sm->planner, det->obstacle_class, det->xm, det->ym,
-                           det->xM, det->yM, (float)det->img_w,
-                           (float)det->img_h, capture_ms);
-  if (rc != PLANNER_OK) {
+  /* A frame of the climb is seen from below the flight height: a box cut at
+   * the top would be ranged from its width and placed short, so the planner
+   * does not get it (it still counts as perception). */
+  const bool from_climb =
+      sm->climbing || ((sm->state == SM_STATE_HOVERING || sm->state == SM_STATE_READY) &&
+                       (int32_t)(capture_ms - sm->level_since_ms) < 0);
+  if (!from_climb &&
+      planner_observe(&sm->planner, det->obstacle_class, det->xm, det->ym, det->xM,
+                      det->yM, (float)det->img_w, (float)det->img_h,
+                      capture_ms) != PLANNER_OK) {
     return false; /* cannot happen after the decoder's checks; never fly on it */
   }
   sm->last_detection_ms = now_ms;
@@ -420,6 +426,7 @@ void sm_step(sm_t *sm, uint32_t now_ms, const sm_pose_t *pose,
       now_pose->z >= sm->target_height - sm->cfg.height_tolerance) {
     sm->climbing = false;
     sm->state = SM_STATE_HOVERING;
+    sm->level_since_ms = now_ms;
     sm->hold.x = now_pose->x;
     sm->hold.y = now_pose->y;
     sm->hold.yaw_deg = now_pose->yaw_deg;

@@ -194,6 +194,7 @@ typedef struct {
   uint32_t phase_start_ms;     /* start of the pre-flight, climb or landing */
   uint32_t ground_since_ms;    /* when the last flight ended */
   uint32_t last_frame_seq;     /* the last frame observed */
+  uint32_t level_since_ms;     /* when this flight's climb reached its height */
   bool clock_started;          /* the times above are valid */
   bool downlink_started;       /* last_pose_ms and last_plan_ms are valid */
   float target_height;         /* height of this flight, m */

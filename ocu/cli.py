@@ -642,6 +642,7 @@ def _bench_configs(args: argparse.Namespace) -> list[BenchConfig]:
             planner=planner,
             deck_stall_s=args.deck_stall,
             fence=not args.no_fence,
+            keepouts=not args.no_keepouts,
         )
         for planner in planners
     ]
@@ -1056,7 +1057,13 @@ def build_parser() -> argparse.ArgumentParser:
         "--no-fence",
         action="store_true",
         help="the guard flies without the room as its flight area (by default it keeps "
-        "0.2 m inside the walls: ocu.sim.world.FENCE_INSET_M)",
+        "0.2 m inside the walls: ocu.sim.world.FENCE_INSET_M) and without keep-outs",
+    )
+    bn.add_argument(
+        "--no-keepouts",
+        action="store_true",
+        help="the guard keeps to the room but is not told of its furniture (by default "
+        "each piece, grown by 0.2 m, is a keep-out box: ocu.sim.world.keepouts_of)",
     )
     bn.add_argument("--format", choices=["raw", "jpeg"], default="raw", help="link timing")
     bn.add_argument("--k-vel", type=float, default=1.5, help="repulsion strength (1.5)")

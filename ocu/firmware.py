@@ -159,6 +159,9 @@ class PlannerConfig:
     fence_y_min: float
     fence_y_max: float
     fence_m: float  # look-ahead: headings reaching the fence within it are blocked
+    # Known keep-out boxes (m, world, axis-aligned): x_min, x_max, y_min, y_max
+    # per box, PLANNER_KEEPOUTS of them; x_min >= x_max means unused.
+    keepout: tuple[float, ...]
 
     @classmethod
     def default(cls, mode: PlannerMode = PlannerMode.PAPER) -> PlannerConfig:

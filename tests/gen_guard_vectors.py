@@ -39,6 +39,7 @@ if __package__ in (None, ""):
 
 from tests.guard_reference import (
     CLASS_NONE,
+    KEEPOUTS,
     MEMORY_SLOTS,
     MODE_GUARD,
     OK,
@@ -197,19 +198,23 @@ class Scenario:
         noise_px: float = 0.0,
         detect_max_m: float = DETECT_MAX_M,
     ) -> tuple[int, tuple[float, float, float, float]]:
-        """The best box of a frame from pose: the nearest obstacle in view."""
+        """The best box of a frame from pose: the nearest obstacle in view,
+        a pinhole's box of it as planner.h's model has it (its nearest edge
+        (width + depth) / pi short of its centre, sized by its depth along
+        the camera's axis)."""
         cfg = self.ref.cfg
         x, y, yaw = pose
         best = None
         for ob in obstacles:
             dist = math.hypot(ob.x - x, ob.y - y)
-            rng = dist - 0.5 * cfg.class_depth[ob.cls]
+            rng = dist - (cfg.class_width[ob.cls] + cfg.class_depth[ob.cls]) / math.pi
             bearing = wrap_deg(math.degrees(math.atan2(ob.y - y, ob.x - x)) - yaw)
             if rng < 0.2 or rng > detect_max_m or abs(bearing) > 75.0:
                 continue
+            depth = rng * math.cos(math.radians(bearing))
             mid = 0.5 * IMG_W - cfg.focal_px * math.tan(math.radians(bearing))
-            half_w = 0.5 * cfg.focal_px * cfg.class_width[ob.cls] / rng
-            half_h = 0.5 * cfg.focal_px * cfg.class_height[ob.cls] / rng
+            half_w = 0.5 * cfg.focal_px * cfg.class_width[ob.cls] / depth
+            half_h = 0.5 * cfg.focal_px * cfg.class_height[ob.cls] / depth
             mid_v = 0.5 * IMG_H + 0.4 * half_h  # on the floor, below the horizon
             edges = [mid - half_w, mid_v - half_h, mid + half_w, mid_v + half_h]
             if noise_px > 0.0:
@@ -238,10 +243,16 @@ class Scenario:
         detect_max_m: float = DETECT_MAX_M,
         ticks_after_done: int = 0,
     ) -> None:
-        """Closed loop: pose, frame (from the pose at its capture), tick, move."""
+        """Closed loop: pose, frame (from the pose at its capture), tick, move.
+        A first flight starts from a drone that has hovered there for
+        latency_ms: its history holds the pose at the first frame's capture."""
         if start is not None:
             self.drone = start
         x, y, yaw = self.drone
+        if not self.trail and latency_ms > 0:
+            hovered = u32(self.t - latency_ms)
+            self.trail.append((hovered, x, y, yaw))
+            self.pose(hovered, x, y, yaw)
         for k in range(ticks):
             t = self.t
             self.trail.append((t, x, y, yaw))
@@ -358,7 +369,10 @@ def hold(sc: Scenario, x: float, y: float, yaw: float, ticks: int, tick_ms: int 
 
 
 def look(sc: Scenario, obstacles: list[Obstacle], pose, noise_px=0.0, lag_ms=50) -> None:
-    """One control tick at a fixed pose with a frame of the obstacles."""
+    """One control tick at a fixed pose with a frame of the obstacles; a
+    first look finds the drone there since the frame's capture."""
+    if not sc.ref.history:
+        sc.pose(u32(sc.t - lag_ms), *pose)
     sc.pose(sc.t, *pose)
     cls, box = sc.camera(obstacles, pose, noise_px)
     sc.observe(u32(sc.t - lag_ms), cls, box)
@@ -455,7 +469,7 @@ def box_fills_view(cls: int, seed: int) -> Scenario:
         seed=seed,
         must=("box_fills_view", range_from, "inside_inflated", "turn_in_place"),
     )
-    sc.fly(22, [Obstacle(0.76 if cls == 2 else 0.5, 0.0, cls)], (0.0, 0.0, 0.0), noise_px=0.5)
+    sc.fly(22, [Obstacle(1.05 if cls == 2 else 0.56, 0.0, cls)], (0.0, 0.0, 0.0), noise_px=0.5)
     return sc
 
 
@@ -587,7 +601,7 @@ def forget_in_view(seed: int) -> Scenario:
         seed=seed,
         must=("miss_in_view", "forgotten_in_view", "empty_frame_out_of_view"),
     )
-    ghost = Obstacle(2.0, 0.0)
+    ghost = Obstacle(2.0, 0.05)
     edge = Obstacle(1.4, 1.05)  # about 37 deg left: inside the view, not well inside
     look(sc, [ghost], (0.0, 0.0, 0.0), lag_ms=30)
     look(sc, [edge], (0.0, 0.0, 0.0), lag_ms=30)
@@ -645,9 +659,9 @@ def hemmed_in(seed: int) -> Scenario:
         Obstacle(-1.1, 0.0, 2),
         Obstacle(0.05, -0.95, 2),
     ]
-    for ob, yaw in zip(boxes, (0.0, 90.0, 180.0, -90.0), strict=True):
+    for ob, yaw in zip(boxes, (0.0, 90.0, 180.0, -70.0), strict=True):
         look(sc, [ob], (0.0, 0.0, yaw), 0.5, lag_ms=0)
-    sc.fly(6, boxes, (0.0, 0.0, -90.0))
+    sc.fly(6, boxes, (0.0, 0.0, -75.0))
     return sc
 
 
@@ -761,7 +775,7 @@ def fence_side(seed: int) -> Scenario:
         seed=seed,
         must=("fence_blocks", "final_reached"),
     )
-    sc.fly(60, [Obstacle(2.0, -0.08)], (0.0, 0.0, 0.0), noise_px=0.5)
+    sc.fly(120, [Obstacle(2.0, -0.08)], (0.0, 0.0, 0.0), noise_px=0.5)
     return sc
 
 
@@ -778,6 +792,43 @@ def fence_stop(seed: int) -> Scenario:
         must=("speed_capped_by_fence", "waypoint_reached", "fence_off_target_outside"),
     )
     sc.fly(50, [], (0.0, 0.7, 80.0))
+    return sc
+
+
+def keepouts(*boxes: tuple[float, float, float, float]) -> list[float]:
+    """planner_config_t.keepout with these boxes first, the rest unused."""
+    flat = [v for b in boxes for v in b]
+    return flat + [0.0] * (4 * KEEPOUTS - len(flat))
+
+
+def keepout_detour(seed: int) -> Scenario:
+    """A desk across the line, a little more to the right, a cube standing
+    on it (seen, but wholly inside the keep-out: not remembered) and another
+    beyond it: the drone sweeps past the desk's half-plane and reaches the
+    target. A second box, never near, stays out."""
+    sc = Scenario(
+        "keepout_detour",
+        [(4.0, 0.3)],
+        {"keepout": keepouts((1.2, 2.4, -0.9, 0.4), (-3.0, -2.0, 2.0, 3.0))},
+        seed=seed,
+        must=("keepout_blocks", "known_ground_dropped", "final_reached"),
+    )
+    sc.fly(90, [Obstacle(1.8, -0.25), Obstacle(3.2, -1.1)], (0.0, 0.0, 0.0), noise_px=0.5)
+    return sc
+
+
+def keepout_inside(seed: int) -> Scenario:
+    """The drone starts inside a keep-out, near its top side: the way out
+    through that side is free. The first waypoint stands in another box,
+    which is left out of that leg; the next leg is fenced by it again."""
+    sc = Scenario(
+        "keepout_inside",
+        [(2.0, 1.5), (3.0, -0.5)],
+        {"keepout": keepouts((-0.5, 0.5, -0.5, 0.1), (1.7, 2.4, 1.2, 1.9))},
+        seed=seed,
+        must=("inside_keepout", "keepout_off_target_inside", "keepout_blocks"),
+    )
+    sc.fly(70, [], (0.1, 0.0, 30.0))
     return sc
 
 
@@ -825,6 +876,8 @@ SCENARIOS = [
     (invalid_inputs, 20),
     (fence_side, 25),
     (fence_stop, 26),
+    (keepout_detour, 27),
+    (keepout_inside, 28),
     (field, 1000),
     (field, 2000),
 ]

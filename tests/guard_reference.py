@@ -49,6 +49,8 @@ MIN_RADIUS_M = 0.1
 SWITCH_DEG = 90.0
 SWEEP_EPS_DEG = 0.5
 FENCE_STOP_M = 0.1  # the speed stops this short of the fence
+DISC_STOP_M = 0.1  # ... and of a disc's own radius
+KNOWN_INSET_M = 0.1  # a box placed this deep in a keep-out is the furniture
 ASSOCIATION_M = 0.3  # the association gate: 0.3 m + 0.15 x range
 ASSOCIATION_PER_M = 0.15
 MIN_BOX_PX = 1.0
@@ -57,6 +59,8 @@ RANGE_MIN_M = 0.05
 RANGE_MAX_M = 20.0
 DEPTH_FLOOR_M = 1e-3
 ALL_ROUND = 360.0  # a sweep's result when no heading is free
+KEEPOUTS = 8  # keep-out boxes a configuration holds
+INSIDE_HALF_DEG = 100.0  # blocked about the normal from beyond a wall or inside a box
 
 
 @dataclass(frozen=True)
@@ -82,11 +86,13 @@ class GuardConfig:
     fence_y_min: float = 0.0
     fence_y_max: float = 0.0
     fence_m: float = 0.5
+    # x_min, x_max, y_min, y_max per box; x_min >= x_max or y_min >= y_max: unused.
+    keepout: tuple[float, ...] = (0.0,) * (4 * KEEPOUTS)
 
     def with_overrides(self, overrides: dict) -> GuardConfig:
         """The planner_config_t fields a scenario sets; paper-only ones ignored."""
         known = {k: v for k, v in overrides.items() if k in self.__dataclass_fields__}
-        for name in ("class_width", "class_depth", "class_height"):
+        for name in ("class_width", "class_depth", "class_height", "keepout"):
             if name in known:
                 known[name] = tuple(known[name])
         return replace(self, **known)
@@ -382,7 +388,10 @@ class GuardPlanner:
         else:
             rng = min(range_w, range_h)
             self.covers.add("range_smaller_of_both")
-        rng = clamp(rng, RANGE_MIN_M, RANGE_MAX_M)
+        # A depth along the camera's axis: the distance is it over cos of the
+        # bearing of what is seen.
+        seen = math.atan((c - 0.5 * (xm + xM)) / f)
+        rng = clamp(rng / math.cos(seen), RANGE_MIN_M, RANGE_MAX_M)
 
         half_angle = math.atan(0.5 * width / rng) * RAD_TO_DEG
         if cut_left and not cut_right:
@@ -392,10 +401,12 @@ class GuardPlanner:
             bearing = math.atan((c - xm) / f) * RAD_TO_DEG - half_angle
             self.covers.add("cut_by_right_edge")
         else:
-            bearing = math.atan((c - 0.5 * (xm + xM)) / f) * RAD_TO_DEG
+            bearing = seen * RAD_TO_DEG
             if cut_left:
                 self.covers.add("box_fills_view")
-        centre = rng + 0.5 * cfg.class_depth[cls]
+        # The nearest edge ranged; the centre beyond it by the mean over the
+        # rotations of half the footprint's extent along the line of sight.
+        centre = rng + (width + cfg.class_depth[cls]) / math.pi
         heading = (cam.yaw_deg + bearing) / RAD_TO_DEG
         return cam.x + centre * math.cos(heading), cam.y + centre * math.sin(heading), rng
 
@@ -424,6 +435,19 @@ class GuardPlanner:
                 keep = widest
                 ox, oy, rng = self._place(keep, *box, cam)
                 self.covers.add("kept_widest_class")
+        radius = 0.5 * math.hypot(cfg.class_width[keep], cfg.class_depth[keep])
+        if self._known_ground(ox, oy, KNOWN_INSET_M):
+            self.covers.add("known_ground_dropped")
+            return
+        cut_side = xm <= EDGE_PX or xM >= img_w - EDGE_PX
+        cut_vertical = ym <= EDGE_PX or yM >= img_h - EDGE_PX
+        if match >= 0 and cut_side and cut_vertical:
+            # Ranges nothing well: keeps the disc it matches alive, in place.
+            d = self.discs[match]
+            d.seen_ms = u32(capture_ms)
+            d.misses = 0
+            self.covers.add("cut_box_keeps_disc")
+            return
         if match >= 0:
             d = self.discs[match]
             d.x += 0.5 * (ox - d.x)
@@ -441,7 +465,7 @@ class GuardPlanner:
                 d = self.discs[oldest]
                 self.covers.add("replaced_least_recent")
             d.x, d.y = ox, oy
-        d.radius = 0.5 * math.hypot(cfg.class_width[keep], cfg.class_depth[keep])
+        d.radius = radius
         d.seen_ms = u32(capture_ms)
         d.active = True
         d.misses = 0
@@ -454,6 +478,31 @@ class GuardPlanner:
                 if self.margins.lt(apart, max(d.radius, o.radius), "same obstacle twice"):
                     o.active = False
                     self.covers.add("duplicate_dropped")
+
+    def _known_ground(self, x: float, y: float, r: float) -> bool:
+        """(x, y) lies r or more inside a keep-out box or beyond the fence:
+        the furniture or the wall, which the map has already."""
+        cfg, m = self.cfg, self.margins
+        fenced = cfg.fence_x_min < cfg.fence_x_max and cfg.fence_y_min < cfg.fence_y_max
+        if fenced and (
+            m.lt(x, cfg.fence_x_min - r, "beyond the fence")
+            or m.gt(x, cfg.fence_x_max + r, "beyond the fence")
+            or m.lt(y, cfg.fence_y_min - r, "beyond the fence")
+            or m.gt(y, cfg.fence_y_max + r, "beyond the fence")
+        ):
+            return True
+        for k in range(KEEPOUTS):
+            x0, x1, y0, y1 = cfg.keepout[4 * k : 4 * k + 4]
+            if x0 + r > x1 - r or y0 + r > y1 - r:
+                continue  # too small to hold the point (an unused box among them)
+            if (
+                m.ge(x, x0 + r, "inside a keep-out")
+                and m.le(x, x1 - r, "inside a keep-out")
+                and m.ge(y, y0 + r, "inside a keep-out")
+                and m.le(y, y1 - r, "inside a keep-out")
+            ):
+                return True
+        return False
 
     # ---- the control tick ----------------------------------------------------------
 
@@ -532,7 +581,7 @@ class GuardPlanner:
                     self.covers.add("target_on_disc")
                     continue
                 self.covers.add("target_inside_shrinks")
-            radius = min(d.radius, inflated)
+            radius = min(d.radius + DISC_STOP_M, inflated)
             if m.gt(dd, inflated, "outside the inflated disc"):
                 half = math.asin(inflated / dd) * RAD_TO_DEG
             else:
@@ -545,8 +594,9 @@ class GuardPlanner:
 
         # The fence: a wall nearer than the look-ahead (never beyond the
         # target) blocks the headings reaching it within it. Walls +x, -y,
-        # -x, +y, as the C orders them.
-        walls: list[tuple[float, float]] = []  # (distance, outward normal deg)
+        # -x, +y, as the C orders them. Then the keep-outs.
+        planes: list[tuple[float, float, float]] = []  # (distance, unit normal x, y)
+        look_m = min(cfg.fence_m, dist)
         fenced = cfg.fence_x_min < cfg.fence_x_max and cfg.fence_y_min < cfg.fence_y_max
         if fenced:
             inside = (
@@ -558,23 +608,68 @@ class GuardPlanner:
             if not inside:
                 self.covers.add("fence_off_target_outside")
             else:
-                look_m = min(cfg.fence_m, dist)
-                for d, normal in (
-                    (cfg.fence_x_max - x, 0.0),
-                    (y - cfg.fence_y_min, -90.0),
-                    (x - cfg.fence_x_min, 180.0),
-                    (cfg.fence_y_max - y, 90.0),
+                for d, normal, nx, ny in (
+                    (cfg.fence_x_max - x, 0.0, 1.0, 0.0),
+                    (y - cfg.fence_y_min, -90.0, 0.0, -1.0),
+                    (x - cfg.fence_x_min, 180.0, -1.0, 0.0),
+                    (cfg.fence_y_max - y, 90.0, 0.0, 1.0),
                 ):
-                    walls.append((d, normal))
+                    planes.append((d, nx, ny))
                     if not m.lt(d, look_m, "wall within the look-ahead"):
                         continue
                     if m.gt(d, 0.0, "inside the fence"):
                         half = math.acos(d / look_m) * RAD_TO_DEG
                     else:
-                        half = 100.0
+                        half = INSIDE_HALF_DEG
                         self.covers.add("outside_the_fence")
                     views.append(View(normal, half, 0.0, -1.0, x, y))
                     self.covers.add("fence_blocks")
+        for k in range(KEEPOUTS):
+            x0, x1, y0, y1 = cfg.keepout[4 * k : 4 * k + 4]
+            if not (x0 < x1 and y0 < y1):
+                continue  # unused: the configuration's own values, no decision
+            if (
+                m.ge(tx, x0, "target in a keep-out")
+                and m.le(tx, x1, "target in a keep-out")
+                and m.ge(ty, y0, "target in a keep-out")
+                and m.le(ty, y1, "target in a keep-out")
+            ):
+                self.covers.add("keepout_off_target_inside")
+                continue
+            dx = clamp(x, x0, x1) - x
+            dy = clamp(y, y0, y1) - y
+            d = math.hypot(dx, dy)
+            # Outside (d > 0) or not: the clamps decide it, on the box's edges.
+            outside = not (
+                m.ge(x, x0, "inside a keep-out")
+                and m.le(x, x1, "inside a keep-out")
+                and m.ge(y, y0, "inside a keep-out")
+                and m.le(y, y1, "inside a keep-out")
+            )
+            if outside:
+                nx, ny = dx / d, dy / d
+                bearing = math.atan2(dy, dx) * RAD_TO_DEG
+            else:
+                # The side least deep (the first of equals); the normal points
+                # into the box, away from it.
+                sides = (
+                    (x - x0, 1.0, 0.0, 0.0),
+                    (x1 - x, -1.0, 0.0, 180.0),
+                    (y - y0, 0.0, 1.0, 90.0),
+                    (y1 - y, 0.0, -1.0, -90.0),
+                )
+                best = sides[0]
+                for side in sides[1:]:
+                    if m.lt(side[0], best[0], "nearest side of a keep-out"):
+                        best = side
+                d, nx, ny, bearing = -best[0], best[1], best[2], best[3]
+                self.covers.add("inside_keepout")
+            planes.append((d, nx, ny))
+            if not m.lt(d, look_m, "keep-out within the look-ahead"):
+                continue
+            half = math.acos(d / look_m) * RAD_TO_DEG if outside else INSIDE_HALF_DEG
+            views.append(View(bearing, half, 0.0, -1.0, x, y))
+            self.covers.add("keepout_blocks")
 
         heading = goal
         blocked = False
@@ -631,11 +726,12 @@ class GuardPlanner:
             if m.gt(b, 0.0, "disc ahead") and m.ge(b * b, c2, "heading hits the disc"):
                 run = min(run, b - math.sqrt(b * b - c2) if c2 > 0.0 else 0.0)
         disc_run = run
-        for d, normal in walls:
-            # Continuous in the heading: no decision where it runs along a wall.
-            c = math.cos((yaw_deg - normal) / RAD_TO_DEG)
+        for d, nx, ny in planes:
+            # Continuous in the heading: no decision where it runs along a plane.
+            c = ux * nx + uy * ny
             run = min(run, max(max(d, 0.0) - FENCE_STOP_M * c, 0.0) / max(c, 1e-6))
-        v_d = min(cfg.v_max, dist) * max(0.0, math.cos(error / RAD_TO_DEG))
+        align = max(0.0, math.cos(error / RAD_TO_DEG))
+        v_d = min(cfg.v_max, dist) * align * align
         if cfg.k_stop * run < v_d and run < disc_run:
             self.covers.add("speed_capped_by_fence")
         if cfg.k_stop * run < v_d:

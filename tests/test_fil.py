@@ -457,6 +457,27 @@ async def test_a_flight_heading_beyond_90_degrees_holds(tmp_path):
     assert resets <= 1, f"the Kalman filter reset {resets} times (once is the boot's)"
 
 
+async def test_the_guard_told_of_the_furniture_flies_round_a_desk_through_the_real_firmware(
+    tmp_path,
+):
+    """The keep-out boxes reach the app as PARAMs (nanonav.ko<k>_*) and the
+    firmware's guard flies round a desk across the line, which the oracle does
+    not report: flown into, the desk would end the flight as a crash."""
+    from ocu.sim.world import Box
+
+    desk = Box(center=(2.0, 0.1, 0.37), size=(0.8, 1.2, 0.74), material="wood", shade=0.5)
+    scenario = dataclasses.replace(
+        EMPTY, name="desk", distractors=(*EMPTY.distractors, desk)
+    ).validate()
+    result = await run_demo(
+        scenario, None, runs_root=tmp_path, name="fil", firmware=fil_support.cf2_build().exe
+    )
+    o = result.outcome
+    fil_log(f"desk through cf2: completed {result.report.completed}, crash {o.crashed}")
+    assert result.ok, (o, result.report.drones[0].result if result.report.drones else None)
+    assert not o.crashed
+
+
 async def test_cf2_dies_with_a_killed_parent(tmp_path):
     # SIGKILL of the simulator (no close(), no atexit): cf2 must not be left
     # spinning at a third of a core.

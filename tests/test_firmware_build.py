@@ -23,9 +23,10 @@ from tests.conftest import ROOT, VECTORS
 FIRMWARE = ROOT / "firmware_app"
 # Both planner modes. The guard mode added about 4 KiB of code and 430 B of
 # state (its obstacle memory and pose history) to the paper mode's 5.8 KiB and
-# 480 B; the STM32F405 has 1 MiB of flash and 192 KiB of RAM.
+# 480 B, its keep-out boxes 128 B more of configuration; the STM32F405 has
+# 1 MiB of flash and 192 KiB of RAM.
 FLASH_BUDGET = 12288  # bytes: planner + state machine + protocol
-STATE_BUDGET = 1024  # bytes: sizeof(sm_t), which holds the planner
+STATE_BUDGET = 1152  # bytes: sizeof(sm_t), which holds the planner
 # Instructions, median: per planner_step (paper mode), and in guard mode per
 # planner_tick and per planner_observe.
 STEP_BUDGET = 3000
@@ -137,7 +138,7 @@ def test_planner_vectors_pass_on_the_emulated_stm32f405_within_the_step_budget(b
         out,
     ), out[-3000:]
     for call in ("planner_tick", "planner_observe"):
-        for workload in ("guard vectors", "guard, 4 discs, 2 walls"):
+        for workload in ("guard vectors", "guard, 4 discs, 2 walls, 8 keep-outs"):
             what = f"{call} ({workload})"
             median = _number(
                 rf"instructions per {re.escape(what)}: min \d+ median (\d+) max \d+", out

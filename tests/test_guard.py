@@ -69,6 +69,15 @@ BEHAVIOURS = {
     "side_released",
     "turn_in_place",
     "speed_capped_by_free_run",
+    # the operator's map: fence and keep-outs
+    "fence_blocks",
+    "fence_off_target_outside",
+    "speed_capped_by_fence",
+    "keepout_blocks",
+    "inside_keepout",
+    "keepout_off_target_inside",
+    "known_ground_dropped",
+    "cut_box_keeps_disc",
     # waypoints and refusals
     "waypoint_reached",
     "final_reached",
@@ -230,6 +239,7 @@ def test_reference_shares_the_header_s_constants_and_the_c_s_defaults():
     assert ref.CLASS_NONE == lib.PLANNER_CLASS_NONE
     assert ref.CLASSES == lib.PLANNER_CLASSES
     assert ref.MODE_GUARD == lib.PLANNER_MODE_GUARD
+    assert ref.KEEPOUTS == lib.PLANNER_KEEPOUTS
     c_default = PlannerConfig.default(PlannerMode.GUARD)
     for f in fields(ref.GuardConfig):
         want, got = getattr(ref.GuardConfig(), f.name), getattr(c_default, f.name)

@@ -101,9 +101,32 @@ def test_touching_the_rooms_furniture_is_a_crash_not_a_success():
     sc = paper_scenario()
     cabinet = Box(center=(2.0, 0.0, 0.6), size=(0.5, 0.5, 1.2), material="metal", shade=0.6)
     sc = dataclasses.replace(sc, obstacles=(), distractors=(*sc.distractors, cabinet)).validate()
-    cfg = RunConfig(scenario=sc, planner=(("mode", int(PlannerMode.GUARD)),), max_time_s=20.0)
+    # Not told of the cabinet (no keep-outs), the guard flies into it.
+    cfg = RunConfig(
+        scenario=sc, planner=(("mode", int(PlannerMode.GUARD)),), max_time_s=20.0, keepouts=False
+    )
     out = run_lockstep(cfg)
     assert out.collided and out.crashed and out.collision_with is None
     assert not out.success
     assert classify(out) == "crash"
     assert out.min_clearance_m == float("inf")  # clearance is to obstacles only
+
+
+def test_the_guard_told_of_the_furniture_flies_round_a_desk_across_its_line():
+    """The furniture as keep-out boxes (ocu.sim.world.keepouts_of, the default):
+    a desk across the straight line, which no detector reports, is flown round;
+    not told of it, the guard flies into it."""
+    from ocu.firmware import PlannerMode
+    from ocu.sim.world import Box
+
+    sc = paper_scenario()
+    desk = Box(center=(2.0, 0.1, 0.37), size=(0.8, 1.2, 0.74), material="wood", shade=0.5)
+    sc = dataclasses.replace(sc, obstacles=(), distractors=(*sc.distractors, desk)).validate()
+    guard = (("mode", int(PlannerMode.GUARD)),)
+    told = run_lockstep(RunConfig(scenario=sc, planner=guard, max_time_s=30.0))
+    assert told.success, told.events[-3:]
+    assert not told.collided
+    # The path leaves the line to pass the desk, and keeps off it.
+    assert max(abs(y) for _, y in told.truth_path) > 0.6
+    blind = run_lockstep(RunConfig(scenario=sc, planner=guard, max_time_s=30.0, keepouts=False))
+    assert blind.crashed and blind.collision_with is None

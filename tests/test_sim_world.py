@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import math
 from dataclasses import replace
 from pathlib import Path
 
@@ -270,9 +271,17 @@ def test_room_contains() -> None:
 
 def test_the_guard_keeps_to_the_room_less_the_inset_and_the_paper_mode_knows_no_fence() -> None:
     from ocu.firmware import PlannerConfig, PlannerMode
-    from ocu.sim.world import FENCE_INSET_M, PAPER_ROOM, fence_of, with_fence
+    from ocu.sim.world import (
+        FENCE_INSET_M,
+        PAPER_ROOM,
+        fence_of,
+        paper_scenario,
+        with_known_map,
+    )
 
-    guard = with_fence({"mode": int(PlannerMode.GUARD), "k_vel": 1.5}, PAPER_ROOM)
+    sc = paper_scenario()
+    assert sc.room == PAPER_ROOM
+    guard = with_known_map({"mode": int(PlannerMode.GUARD), "k_vel": 1.5}, sc)
     assert guard["fence_x_min"] == pytest.approx(PAPER_ROOM.x_min + FENCE_INSET_M)
     assert guard["fence_x_max"] == pytest.approx(PAPER_ROOM.x_max - FENCE_INSET_M)
     assert guard["fence_y_min"] == pytest.approx(PAPER_ROOM.y_min + FENCE_INSET_M)
@@ -280,9 +289,10 @@ def test_the_guard_keeps_to_the_room_less_the_inset_and_the_paper_mode_knows_no_
     assert guard["k_vel"] == 1.5
     PlannerConfig.default().replace(**guard).to_c()  # a valid configuration
     paper = {"mode": int(PlannerMode.PAPER), "margin_px": 20.0}
-    assert with_fence(paper, PAPER_ROOM) == paper
+    assert with_known_map(paper, sc) == paper
     own = {"mode": int(PlannerMode.GUARD), "fence_x_min": 0.0, "fence_x_max": 0.0}
-    assert with_fence(own, PAPER_ROOM) == own  # a fence of its own (here: none) is kept
+    mine = with_known_map(own, sc, keepouts=False)
+    assert mine == own  # a fence of its own (here: none) is kept
     assert fence_of(PAPER_ROOM, 0.0)["fence_x_max"] == PAPER_ROOM.x_max
 
 
@@ -298,3 +308,64 @@ def test_a_fence_config_out_of_range_is_refused() -> None:
     ):
         with pytest.raises(ValueError, match="invalid planner configuration"):
             base.replace(**bad).to_c()
+
+
+def _inside(box, x: float, y: float) -> bool:
+    return box[0] <= x <= box[1] and box[2] <= y <= box[3]
+
+
+@pytest.mark.parametrize("slots", [8, 4, 1])
+def test_the_furniture_becomes_at_most_slots_keep_out_boxes_that_hold_every_piece(slots) -> None:
+    from ocu.sim.world import FENCE_INSET_M, keepouts_of, paper_scenario
+
+    sc = paper_scenario()
+    assert len(sc.distractors) > slots  # merging has work to do
+    boxes = keepouts_of(sc, slots=slots)
+    assert len(boxes) == slots
+    for fp in sc.distractor_footprints():
+        # Each piece, grown by the inset, lies inside one box: nothing is lost.
+        for cx, cy in fp.corners():
+            for dx, dy in ((-1, -1), (-1, 1), (1, -1), (1, 1)):
+                x, y = cx + dx * FENCE_INSET_M * 0.999, cy + dy * FENCE_INSET_M * 0.999
+                assert any(_inside(b, x, y) for b in boxes), (x, y)
+    if slots > 1:
+        # The start and the waypoints stay out of every box while a merge can avoid it.
+        for x, y in [sc.start[:2], *sc.waypoints]:
+            assert not any(_inside(b, x, y) for b in boxes)
+
+
+def test_the_guard_gets_the_furniture_as_keep_outs_and_the_paper_mode_does_not() -> None:
+    from ocu.firmware import PlannerConfig, PlannerMode
+    from ocu.sim.world import (
+        keepout_field,
+        keepout_slots,
+        keepouts_of,
+        paper_scenario,
+        with_known_map,
+    )
+
+    sc = paper_scenario()
+    guard = with_known_map({"mode": int(PlannerMode.GUARD)}, sc)
+    assert guard["keepout"] == keepout_field(keepouts_of(sc))
+    assert len(guard["keepout"]) == 4 * keepout_slots()
+    cfg = PlannerConfig.default().replace(**guard)
+    cfg.to_c()  # valid
+    assert cfg.keepout == pytest.approx(guard["keepout"])
+    assert "keepout" not in with_known_map({"mode": int(PlannerMode.GUARD)}, sc, keepouts=False)
+    paper = {"mode": int(PlannerMode.PAPER)}
+    assert with_known_map(paper, sc) == paper
+    own = {"mode": int(PlannerMode.GUARD), "keepout": (0.0,) * 32}
+    assert with_known_map(own, sc)["keepout"] == own["keepout"]
+    with pytest.raises(ValueError, match="at most"):
+        keepout_field([(0.0, 1.0, 0.0, 1.0)] * (keepout_slots() + 1))
+
+
+def test_a_keep_out_value_out_of_range_is_refused() -> None:
+    from ocu.firmware import PlannerConfig, PlannerMode
+
+    base = PlannerConfig.default(PlannerMode.GUARD)
+    for bad in (math.nan, math.inf, 1e4):
+        values = list(base.keepout)
+        values[5] = bad
+        with pytest.raises(ValueError, match="invalid planner configuration"):
+            base.replace(keepout=tuple(values)).to_c()

@@ -3,6 +3,7 @@ idempotent commands, plan upload and failsafe timings."""
 
 from __future__ import annotations
 
+import dataclasses
 import itertools
 import math
 from collections.abc import Callable
@@ -732,3 +733,24 @@ def test_a_plan_beyond_the_flight_area_is_refused_with_its_own_event():
         assert len(d.sm.snapshot()) == len(before)
     d.upload([(area, -area)])  # the edge is inside
     assert d.sm.last_event == Event.PLAN_LOADED
+
+
+def test_frames_of_the_climb_do_not_reach_the_planner():
+    """Seen from below the flight height, a box would be ranged from its width
+    and placed short (planner.h): a frame captured before the climb ended is
+    perception (it keeps the drone from holding) but not the planner's."""
+    d = Drone()
+    assert d.command(CommandKind.TAKEOFF) == 0
+    d.until(lambda d: d.sm.climbing)
+    wide = Detection(1, 0, ObstacleClass.LARGE, 0.9, 10.0, 10.0, 314.0, 230.0, 324, 244)
+    assert d.send(wide.serialize()) == 0  # accepted...
+    assert d.sm._sm.planner.safety == 1.0  # ...but not observed
+    d.until(lambda d: d.sm.state == State.HOVERING)
+    d.tick(5)
+    climb_ms = d.now - d.sm._sm.level_since_ms + 100  # captured 0.1 s before the height
+    late = dataclasses.replace(wide, frame_seq=2, age_ms=climb_ms)
+    assert d.send(late.serialize()) == 0
+    assert d.sm._sm.planner.safety == 1.0
+    level = dataclasses.replace(wide, frame_seq=3, age_ms=0)
+    assert d.send(level.serialize()) == 0
+    assert d.sm._sm.planner.safety <= 0.5

@@ -49,10 +49,13 @@ CONFIG_FIELDS = (
     ("fence_y_min", "float"),
     ("fence_y_max", "float"),
     ("fence_m", "float"),
+    ("keepout", "keepouts"),
 )
 CONFIG_NAMES = tuple(name for name, _ in CONFIG_FIELDS)
 PAPER_FIELDS = 10  # a positional config lists the paper mode's fields only
 CLASSES = 4  # PLANNER_CLASSES
+KEEPOUT_FLOATS = 4 * 8  # 4 * PLANNER_KEEPOUTS
+ARRAY_LENGTHS = {"classes": CLASSES, "keepouts": KEEPOUT_FLOATS}
 FLOAT_FIELDS = ("v_forward", "yaw_rate", "safety", "v_rep", "risk", "psi_r", "psi_rep")
 INT_FIELDS = ("waypoint_index", "event", "done")
 # Per op: the C enumerator, the number of float args, and whether it takes a
@@ -106,8 +109,9 @@ def c_config_value(kind: str, value: object, where: str) -> str:
         return c_int(value, where)
     if kind == "uint":
         return c_uint32(value, where)
-    if not isinstance(value, list) or len(value) != CLASSES:
-        raise VectorError(f"{where}: {value!r} is not a list of {CLASSES} numbers")
+    n = ARRAY_LENGTHS[kind]
+    if not isinstance(value, list) or len(value) != n:
+        raise VectorError(f"{where}: {value!r} is not a list of {n} numbers")
     return "{" + ", ".join(c_float(v, where) for v in value) + "}"
 
 

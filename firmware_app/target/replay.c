@@ -124,16 +124,16 @@ static void scenario_config(const vec_scenario_t *sc, planner_config_t *cfg) {
     cfg->field = sc->config.field;          \
   }                                         \
   bit++;
-#define APPLY_CLASSES(field)                      \
+#define APPLY_ARRAY(field, n)                     \
   if ((sc->cfg_mask & (1u << bit)) != 0u) {       \
-    for (int k = 0; k < PLANNER_CLASSES; k++) {   \
+    for (int k = 0; k < (n); k++) {               \
       cfg->field[k] = sc->config.field[k];        \
     }                                             \
   }                                               \
   bit++;
-  VEC_CONFIG_FIELDS(APPLY, APPLY_CLASSES)
+  VEC_CONFIG_FIELDS(APPLY, APPLY_ARRAY)
 #undef APPLY
-#undef APPLY_CLASSES
+#undef APPLY_ARRAY
 }
 
 static uint32_t clock_now(const replay_platform_t *plat) {

@@ -160,11 +160,12 @@ void target_main(void) {
               result.samples[VEC_OP_POSE]);
 
   rc |= workload_run(&plat, &workload);
-  print_stats(&cal, "planner_tick (guard, 4 discs, 2 walls)", workload.tick_ticks, workload.ticks);
-  print_stats(&cal, "planner_observe (guard, 4 discs, 2 walls)", workload.observe_ticks,
-              workload.observations);
-  print_stats(&cal, "planner_record_pose (guard, 4 discs, 2 walls)", workload.pose_ticks,
-              workload.ticks);
+  print_stats(&cal, "planner_tick (guard, 4 discs, 2 walls, 8 keep-outs)",
+              workload.tick_ticks, workload.ticks);
+  print_stats(&cal, "planner_observe (guard, 4 discs, 2 walls, 8 keep-outs)",
+              workload.observe_ticks, workload.observations);
+  print_stats(&cal, "planner_record_pose (guard, 4 discs, 2 walls, 8 keep-outs)",
+              workload.pose_ticks, workload.ticks);
 
   fmt_t f;
   fmt_reset(&f);

@@ -54,13 +54,15 @@ typedef struct {
 
 /* Bit order of vec_scenario_t.cfg_mask, the order of planner_config_t
  * (gen_vectors.py has the same list). X: a scalar field, A: an array of
- * PLANNER_CLASSES floats. */
+ * floats and its length. */
 #define VEC_CONFIG_FIELDS(X, A) \
   X(k_vel) X(alpha) X(beta) X(v_max) X(yaw_rate_max) X(dt) X(margin_px) \
   X(risk_min) X(risk_max) X(target_radius) X(mode) X(focal_px) \
-  A(class_width) A(class_depth) A(class_height) X(clearance_m) X(gate_m) \
+  A(class_width, PLANNER_CLASSES) A(class_depth, PLANNER_CLASSES) \
+  A(class_height, PLANNER_CLASSES) X(clearance_m) X(gate_m) \
   X(k_stop) X(memory_ms) X(release_ms) X(forget_frames) X(fence_x_min) \
-  X(fence_x_max) X(fence_y_min) X(fence_y_max) X(fence_m)
+  X(fence_x_max) X(fence_y_min) X(fence_y_max) X(fence_m) \
+  A(keepout, 4 * PLANNER_KEEPOUTS)
 
 extern const vec_table_t vec_table_paper;
 extern const vec_table_t vec_table_guard;

@@ -11,16 +11,25 @@
 #define IMG_H 244.0f
 #define TICK_MS 10u
 #define DEG_PER_RAD 57.29577951f
+#define PI_F 3.14159265f
 
 typedef struct {
   float x, y;
   int cls;
 } obstacle_t;
 
-/* Four cubes and columns near the line to the first waypoint: every one is
- * within reach of the target all the way, the first blocks its bearing. */
+/* Four cubes and columns near the line to the first waypoint, inside the
+ * fence's corridor: every one is within reach of the target all the way, the
+ * first blocks its bearing. */
 static const obstacle_t obstacles[WORKLOAD_OBSTACLES] = {
-    {2.0f, 0.1f, 0}, {2.8f, -0.8f, 3}, {3.4f, 0.9f, 0}, {4.2f, 0.2f, 1}};
+    {2.0f, 0.1f, 0}, {2.8f, -0.2f, 3}, {3.6f, 0.25f, 0}, {4.6f, -0.15f, 1}};
+/* Every keep-out slot in use, as a furnished room fills them: two desks
+ * beside the corridor, within the look-ahead all the way (they block
+ * headings every tick), and six pieces along far walls. */
+static const float keepouts[4 * PLANNER_KEEPOUTS] = {
+    0.2f, 1.4f, 0.45f, 1.0f,   0.4f, 1.6f, -1.0f, -0.45f,
+    -2.0f, 0.0f, 3.0f, 3.8f,   1.0f, 3.0f, 3.0f, 3.8f,   3.5f, 5.0f, 3.0f, 3.8f,
+    -2.0f, 0.0f, -3.8f, -3.0f, 1.0f, 3.0f, -3.8f, -3.0f, 3.5f, 5.0f, -3.8f, -3.0f};
 static const float waypoints[] = {6.0f, 0.0f, 6.0f, 3.0f};
 
 static uint32_t clock_now(const replay_platform_t *plat) {
@@ -28,15 +37,18 @@ static uint32_t clock_now(const replay_platform_t *plat) {
 }
 
 /* The box a camera at (x, y, yaw) sees of ob, as planner.h's model has it:
- * width focal x class width / range, centred on the bearing. */
+ * the nearest edge (width + depth) / pi short of the centre, sized by its
+ * depth along the camera's axis, centred on the bearing. */
 static void camera_box(const planner_config_t *cfg, const obstacle_t *ob, float x, float y,
                        float yaw_deg, float box[4]) {
   const float dx = ob->x - x, dy = ob->y - y;
-  const float range = sqrtf(dx * dx + dy * dy) - 0.5f * cfg->class_depth[ob->cls];
+  const float range = sqrtf(dx * dx + dy * dy) -
+                      (cfg->class_width[ob->cls] + cfg->class_depth[ob->cls]) / PI_F;
   const float bearing = atan2f(dy, dx) - yaw_deg / DEG_PER_RAD;
+  const float depth = range * cosf(bearing);
   const float mid = 0.5f * IMG_W - cfg->focal_px * tanf(bearing);
-  const float half_w = 0.5f * cfg->focal_px * cfg->class_width[ob->cls] / range;
-  const float half_h = 0.5f * cfg->focal_px * cfg->class_height[ob->cls] / range;
+  const float half_w = 0.5f * cfg->focal_px * cfg->class_width[ob->cls] / depth;
+  const float half_h = 0.5f * cfg->focal_px * cfg->class_height[ob->cls] / depth;
   box[0] = fmaxf(mid - half_w, 0.0f);
   box[1] = fmaxf(0.5f * IMG_H - half_h, 0.0f);
   box[2] = fminf(mid + half_w, IMG_W);
@@ -70,6 +82,9 @@ int workload_run(const replay_platform_t *plat, workload_result_t *res) {
   cfg.fence_x_max = 10.0f;
   cfg.fence_y_min = -0.35f;
   cfg.fence_y_max = 0.35f;
+  for (int i = 0; i < 4 * PLANNER_KEEPOUTS; i++) {
+    cfg.keepout[i] = keepouts[i];
+  }
   planner_init(&planner, &cfg);
   res->ticks = 0;
   res->observations = 0;

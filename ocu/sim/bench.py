@@ -433,8 +433,10 @@ class BenchConfig:
     # uniformly in the range per flight (stall_length); None: no outage.
     deck_stall_s: tuple[float, float] | None = None
     max_time_s: float = 60.0
-    # The guard keeps to the room (ocu.sim.world.with_fence); False: no fence.
+    # The guard keeps to the room (ocu.sim.world.with_known_map); False: no
+    # fence and no keep-outs. keepouts False: the fence without the furniture.
     fence: bool = True
+    keepouts: bool = True
 
     def __post_init__(self) -> None:
         if self.planner not in PLANNERS:
@@ -468,6 +470,8 @@ class BenchConfig:
             parts.append(f"deck stall {self.deck_stall_s[0]:g}-{self.deck_stall_s[1]:g} s")
         if not self.fence and self.planner != "paper":
             parts.append("no fence")
+        elif not self.keepouts and self.planner != "paper":
+            parts.append("no keep-outs")
         return ", ".join(parts)
 
     def header(self) -> dict[str, Any]:
@@ -485,6 +489,7 @@ class BenchConfig:
             "deck_stall_s": list(self.deck_stall_s) if self.deck_stall_s else None,
             "max_time_s": self.max_time_s,
             "fence": self.fence and self.planner != "paper",
+            "keepouts": self.fence and self.keepouts and self.planner != "paper",
         }
 
 
@@ -567,6 +572,7 @@ def run_config(job: Job, cfg: BenchConfig) -> RunConfig:
         max_time_s=cfg.max_time_s,
         outage_s=stall_length(job, cfg),
         fence=cfg.fence,
+        keepouts=cfg.keepouts,
     )
 
 

@@ -30,7 +30,7 @@ from ocu.sim.camera import Camera, CameraConfig, CameraPose, Render
 from ocu.sim.drone import DroneParams, SimDrone
 from ocu.sim.oracle import PERFECT, OracleDetector, OracleErrors
 from ocu.sim.timing import FrameSchedule, LinkTiming
-from ocu.sim.world import Scenario, with_fence
+from ocu.sim.world import Scenario, with_known_map
 
 #: Radio latency OCU -> drone (Crazyradio round trips are ~1-2 ms each way;
 #: cflib queues add some): the default for lockstep runs.
@@ -58,9 +58,12 @@ class RunConfig:
     # A deck outage of this long (s), from the first tick the planner finds an
     # obstacle critical (risk > 0): the worst moment to lose the camera.
     outage_s: float = 0.0
-    # The guard keeps to the room (ocu.sim.world.with_fence) unless the
-    # planner overrides set a fence of their own, or this is False.
+    # The guard keeps to the room and off its furniture (ocu.sim.world.
+    # with_known_map) unless the planner overrides set their own, or these are
+    # False: fence False flies with neither, keepouts False without the
+    # furniture's keep-outs.
     fence: bool = True
+    keepouts: bool = True
 
     def link_timing(self) -> LinkTiming:
         return self.timing or LinkTiming.for_format(self.fmt)
@@ -105,7 +108,9 @@ def run_lockstep(
 
     wall0 = time.perf_counter()
     sc = cfg.scenario
-    overrides = with_fence(cfg.planner, sc.room) if cfg.fence else dict(cfg.planner)
+    overrides = (
+        with_known_map(cfg.planner, sc, keepouts=cfg.keepouts) if cfg.fence else dict(cfg.planner)
+    )
     planner = PlannerConfig.default().replace(k_vel=cfg.k_vel, **overrides)
     sm = StateMachine(planner=planner)
     select = selection_for(PlannerMode(planner.mode))

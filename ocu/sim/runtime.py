@@ -45,7 +45,7 @@ from ocu.onboard import OnboardApp, serve_udp
 from ocu.sim.drone import DroneParams, SimDrone, TruthPose
 from ocu.sim.simdeck import DEFAULT_JPEG_QUALITY, SimDeck
 from ocu.sim.timing import LinkTiming
-from ocu.sim.world import with_fence
+from ocu.sim.world import with_known_map
 
 log = logging.getLogger(__name__)
 
@@ -115,9 +115,10 @@ class SimConfig:
         self.sm_config()
 
     def planner_overrides(self) -> dict[str, Any]:
-        """``planner`` as the drone gets it: with the room's fence for the
-        guard (ocu.sim.world.with_fence) unless ``planner`` sets one."""
-        return with_fence(self.planner, self.scenario.room)
+        """``planner`` as the drone gets it: with the room's fence and its
+        furniture's keep-outs for the guard (ocu.sim.world.with_known_map)
+        unless ``planner`` sets its own."""
+        return with_known_map(self.planner, self.scenario)
 
     def planner_config(self) -> PlannerConfig:
         try:

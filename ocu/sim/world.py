@@ -332,15 +332,97 @@ def fence_of(room: Room, inset: float = FENCE_INSET_M) -> dict[str, float]:
     }
 
 
-def with_fence(overrides: Mapping[str, Any], room: Room) -> dict[str, Any]:
-    """PlannerConfig ``overrides`` plus the room's fence (``fence_of``) when
-    they choose the guard mode and set no fence of their own; the paper mode
-    knows no fence, and is left as it is."""
+def keepout_slots() -> int:
+    """How many keep-out boxes the onboard planner holds (PLANNER_KEEPOUTS)."""
+    from ocu.firmware import lib
+
+    return int(lib.PLANNER_KEEPOUTS)
+
+
+def _area(b: tuple[float, float, float, float]) -> float:
+    return (b[1] - b[0]) * (b[3] - b[2])
+
+
+def _union(
+    a: tuple[float, float, float, float], b: tuple[float, float, float, float]
+) -> tuple[float, float, float, float]:
+    return (min(a[0], b[0]), max(a[1], b[1]), min(a[2], b[2]), max(a[3], b[3]))
+
+
+def _holds(b: tuple[float, float, float, float], x: float, y: float) -> bool:
+    return b[0] <= x <= b[1] and b[2] <= y <= b[3]
+
+
+def keepouts_of(
+    sc: Scenario, inset: float = FENCE_INSET_M, slots: int | None = None
+) -> list[tuple[float, float, float, float]]:
+    """The furniture of ``sc`` as at most ``slots`` axis-aligned keep-out
+    boxes, (x_min, x_max, y_min, y_max) m: each piece's bounding box grown by
+    ``inset`` (the fence's: the drone's radius and its drift), then, while there
+    are too many, the two whose union adds the least area merged into it. A
+    union that would hold the start or a waypoint is merged only when no other
+    is left (the planner leaves a box holding its target out, so such a box
+    would not protect that leg). Every box holds what it replaced: merging
+    only ever keeps the drone further away."""
+    boxes: list[tuple[float, float, float, float]] = []
+    for fp in sc.distractor_footprints():
+        c = fp.corners()
+        boxes.append(
+            (
+                float(c[:, 0].min()) - inset,
+                float(c[:, 0].max()) + inset,
+                float(c[:, 1].min()) - inset,
+                float(c[:, 1].max()) + inset,
+            )
+        )
+    slots = keepout_slots() if slots is None else slots
+    points = [sc.start[:2], *sc.waypoints]
+    while len(boxes) > slots:
+        best: tuple[bool, float, int, int] | None = None
+        for i in range(len(boxes)):
+            for j in range(i + 1, len(boxes)):
+                u = _union(boxes[i], boxes[j])
+                covers = any(_holds(u, px, py) for px, py in points) and not any(
+                    _holds(boxes[i], px, py) or _holds(boxes[j], px, py) for px, py in points
+                )
+                cost = _area(u) - _area(boxes[i]) - _area(boxes[j])
+                key = (covers, cost, i, j)
+                if best is None or key < best:
+                    best = key
+        assert best is not None
+        _, _, i, j = best
+        merged = _union(boxes[i], boxes[j])
+        boxes = [b for k, b in enumerate(boxes) if k not in (i, j)] + [merged]
+    return boxes
+
+
+def keepout_field(boxes: Iterable[tuple[float, float, float, float]]) -> tuple[float, ...]:
+    """planner_config_t.keepout for ``boxes`` (at most keepout_slots()), the
+    unused slots zero."""
+    slots = keepout_slots()
+    flat = [float(v) for b in boxes for v in b]
+    if len(flat) > 4 * slots:
+        raise ValueError(f"at most {slots} keep-out boxes, got {len(flat) // 4}")
+    return tuple(flat + [0.0] * (4 * slots - len(flat)))
+
+
+def with_known_map(
+    overrides: Mapping[str, Any], sc: Scenario, *, keepouts: bool = True
+) -> dict[str, Any]:
+    """PlannerConfig ``overrides`` plus what the operator knows of ``sc``'s room
+    when they choose the guard mode: its fence (``fence_of``) unless they set
+    one of their own, and its furniture as keep-outs (``keepouts_of``) unless
+    they set ``keepout`` or ``keepouts`` is False. The paper mode knows
+    neither, and is left as it is."""
     from ocu.firmware import PlannerMode
 
     out = dict(overrides)
-    if out.get("mode") == PlannerMode.GUARD and not any(k in out for k in FENCE_FIELDS):
-        out.update(fence_of(room))
+    if out.get("mode") != PlannerMode.GUARD:
+        return out
+    if not any(k in out for k in FENCE_FIELDS):
+        out.update(fence_of(sc.room))
+    if keepouts and "keepout" not in out:
+        out["keepout"] = keepout_field(keepouts_of(sc))
     return out
 
 

@@ -50,6 +50,25 @@ PARAMS_FROM_PLANNER = {
     "fence_y_max": "fence_y1",
     "fence_m": "fence_m",
 }
+#: planner_config_t.keepout's four numbers per box, as the PARAMs name them.
+KEEPOUT_PARAM_SUFFIXES = ("x0", "x1", "y0", "y1")
+
+
+def app_params(overrides: Mapping[str, Any]) -> dict[str, Any]:
+    """The nanonav PARAM values (names without the group) for the planner
+    ``overrides`` the app takes: the fields of PARAMS_FROM_PLANNER, and the
+    keep-out boxes in use as ko<k>_x0 .. ko<k>_y1 (an unused one is the
+    app's default already). The rest stays the app's own."""
+    out = {PARAMS_FROM_PLANNER[k]: v for k, v in overrides.items() if k in PARAMS_FROM_PLANNER}
+    flat = tuple(overrides.get("keepout", ()))
+    for k in range(len(flat) // 4):
+        box = flat[4 * k : 4 * k + 4]
+        if box[0] < box[1] and box[2] < box[3]:
+            for suffix, value in zip(KEEPOUT_PARAM_SUFFIXES, box, strict=True):
+                out[f"ko{k}_{suffix}"] = float(value)
+    return out
+
+
 CACHE_DIR = Path(__file__).resolve().parents[3] / "build" / "fil" / "cflib-cache"
 
 

@@ -35,7 +35,7 @@ from ocu.sim.drone import (
     signed_distance,
 )
 from ocu.sim.fil.bridge import Faults, FilBridge
-from ocu.sim.fil.fwlog import PARAMS_FROM_PLANNER, FirmwareClient
+from ocu.sim.fil.fwlog import FirmwareClient, app_params
 from ocu.sim.fil.process import Cf2Process
 
 log = logging.getLogger(__name__)
@@ -202,8 +202,7 @@ class FilBackend:
         self.boot_starts = 0  # cf2 starts the boot took (1 = no restart)
         self.client: FirmwareClient | None = None
         if firmware_client:
-            fields = config.planner_overrides().items()
-            params = {PARAMS_FROM_PLANNER[k]: v for k, v in fields if k in PARAMS_FROM_PLANNER}
+            params = app_params(config.planner_overrides())
             self.client = FirmwareClient("", self.run_dir / "firmware_log.csv", params)
         elif config.planner:
             log.warning("FIL without a firmware client: %s not set on the app", config.planner)
