@@ -241,12 +241,14 @@ static bool handle_detection(sm_t *sm, uint32_t now_ms,
    * age, less nothing for the radio (a few ms). */
   const uint32_t capture_ms =
       det->age_ms == NAV_AGE_UNKNOWN ? now_ms : now_ms - det->age_ms;
-  /* A frame of the climb is seen from below the flight height: a box cut at
-   * the top would be ranged from its width and placed short, so the planner
-   * does not get it (it still counts as perception). */
+  /* A frame of the climb is seen from below the flight height: the guard
+   * would range a box cut at the top from its width and place it short, so
+   * it does not get it (it still counts as perception). The paper mode reads
+   * only the box's width, and gets every frame as it always has. */
   const bool from_climb =
-      sm->climbing || ((sm->state == SM_STATE_HOVERING || sm->state == SM_STATE_READY) &&
-                       (int32_t)(capture_ms - sm->level_since_ms) < 0);
+      sm->planner.cfg.mode == PLANNER_MODE_GUARD &&
+      (sm->climbing || ((sm->state == SM_STATE_HOVERING || sm->state == SM_STATE_READY) &&
+                        (int32_t)(capture_ms - sm->level_since_ms) < 0));
   if (!from_climb &&
       planner_observe(&sm->planner, det->obstacle_class, det->xm, det->ym, det->xM,
                       det->yM, (float)det->img_w, (float)det->img_h,

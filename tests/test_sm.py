@@ -17,6 +17,8 @@ from ocu.firmware import (
     Check,
     CommandResult,
     Event,
+    PlannerConfig,
+    PlannerMode,
     Pose,
     Setpoint,
     SmConfig,
@@ -735,22 +737,31 @@ def test_a_plan_beyond_the_flight_area_is_refused_with_its_own_event():
     assert d.sm.last_event == Event.PLAN_LOADED
 
 
-def test_frames_of_the_climb_do_not_reach_the_planner():
+def _discs(d: Drone) -> int:
+    return sum(disc.active for disc in d.sm._sm.planner.guard.discs)
+
+
+def test_frames_of_the_climb_do_not_reach_the_guard():
     """Seen from below the flight height, a box would be ranged from its width
-    and placed short (planner.h): a frame captured before the climb ended is
-    perception (it keeps the drone from holding) but not the planner's."""
-    d = Drone()
-    assert d.command(CommandKind.TAKEOFF) == 0
-    d.until(lambda d: d.sm.climbing)
+    and placed short (planner.h): in guard mode a frame captured before the
+    climb ended is perception (it keeps the drone from holding) but not the
+    planner's. The paper mode gets it."""
+    guard = Drone(StateMachine(planner=PlannerConfig.default(PlannerMode.GUARD)))
+    paper = Drone()
     wide = Detection(1, 0, ObstacleClass.LARGE, 0.9, 10.0, 10.0, 314.0, 230.0, 324, 244)
-    assert d.send(wide.serialize()) == 0  # accepted...
-    assert d.sm._sm.planner.safety == 1.0  # ...but not observed
+    for d in (guard, paper):
+        assert d.command(CommandKind.TAKEOFF) == 0
+        d.until(lambda d: d.sm.climbing)
+        assert d.send(wide.serialize()) == 0  # accepted
+    assert _discs(guard) == 0  # ...but not placed
+    assert paper.sm._sm.planner.safety <= 0.5  # ...observed as ever
+    d = guard
     d.until(lambda d: d.sm.state == State.HOVERING)
     d.tick(5)
     climb_ms = d.now - d.sm._sm.level_since_ms + 100  # captured 0.1 s before the height
     late = dataclasses.replace(wide, frame_seq=2, age_ms=climb_ms)
     assert d.send(late.serialize()) == 0
-    assert d.sm._sm.planner.safety == 1.0
+    assert _discs(d) == 0
     level = dataclasses.replace(wide, frame_seq=3, age_ms=0)
     assert d.send(level.serialize()) == 0
-    assert d.sm._sm.planner.safety <= 0.5
+    assert _discs(d) == 1
