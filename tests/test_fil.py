@@ -137,7 +137,9 @@ async def fil_drone(
     try:
         await link.open()
         pilot.start()
-        await pilot.wait(lambda s: bool(s.flags & StateFlag.CAN_TAKE_OFF), 10.0)
+        # Set-up, not what a test measures: a loaded host boots cf2 and
+        # settles its estimator slower (10 s was once too short in CI).
+        await pilot.wait(lambda s: bool(s.flags & StateFlag.CAN_TAKE_OFF), 30.0)
         yield runtime, backend, pilot
     finally:
         await pilot.stop()
