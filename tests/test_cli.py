@@ -8,6 +8,7 @@ import signal
 import socket
 import subprocess
 import sys
+import threading
 import time
 
 import pytest
@@ -70,6 +71,9 @@ def test_sim_serves_a_deck_stream_until_interrupted():
         stderr=subprocess.STDOUT,
         text=True,
         env={**os.environ, "PYTHONUNBUFFERED": "1"},
+        # Ctrl-C as a terminal delivers it: a test run started in the background
+        # (`nohup ... &`) ignores SIGINT, and its children would inherit that.
+        preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL),
     )
     try:
         port = None
@@ -80,6 +84,11 @@ def test_sim_serves_a_deck_stream_until_interrupted():
             if m:
                 port = int(m.group(1))
         assert port, "the simulator did not print its deck address"
+        # Drain its output from here on: a full pipe would block the simulator
+        # (a loaded machine makes it log more), and the lines explain a failure.
+        rest: list[str] = []
+        drain = threading.Thread(target=lambda: rest.extend(proc.stdout), daemon=True)
+        drain.start()
         with socket.create_connection(("127.0.0.1", port), timeout=5) as s:
             s.settimeout(5)
             head = b""
@@ -87,7 +96,11 @@ def test_sim_serves_a_deck_stream_until_interrupted():
                 head += s.recv(5 - len(head))
         assert head == bytes([0x0D, 0x00, 0x63, 0x05, 0xBC])  # the deck's image header
         proc.send_signal(signal.SIGINT)
-        assert proc.wait(timeout=15) == 0
+        try:
+            status = proc.wait(timeout=30)
+        except subprocess.TimeoutExpired:
+            raise AssertionError("no exit 30 s after SIGINT:\n" + "".join(rest[-40:])) from None
+        assert status == 0, "".join(rest[-40:])
     finally:
         if proc.poll() is None:
             proc.kill()
