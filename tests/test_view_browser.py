@@ -1,6 +1,8 @@
 """The live view in a real browser (Debian's chromium, driven by Selenium
 through chromium-driver): during a simulated flight (`nanonav demo --view`'s
-run_demo, real time, the shipped model) the page shows a camera frame with
+run_demo, real time, the oracle's boxes: this test is about the page, and a
+flight of the learned detector can end in a collision, a shortfall the
+navigation benchmark measures) the page shows a camera frame with
 the sent box drawn over it and the state "ready"; afterwards the page replays
 the run folder (`nanonav view`). The DOM and the screenshot's pixels are
 checked. Skipped where chromium is missing, mandatory with CI=true.
@@ -119,8 +121,6 @@ def watch(url: str, replay_url_future: Any, shots: Path) -> dict[str, Any]:
 
 
 async def test_the_page_shows_the_frame_its_box_and_ready_live_and_in_replay(tmp_path):
-    from ocu.cli import DEFAULT_MODEL
-    from ocu.detector import OnnxDetector
     from ocu.sim.demo import run_demo
     from ocu.sim.world import load_scenario
     from ocu.view.live import LiveHub
@@ -137,7 +137,7 @@ async def test_the_page_shows_the_frame_its_box_and_ready_live_and_in_replay(tmp
     demo = loop.create_task(
         run_demo(
             load_scenario("paper"),
-            OnnxDetector(DEFAULT_MODEL),
+            None,  # the oracle
             runs_root=tmp_path / "runs",
             view=hub,
             record_frames=True,
