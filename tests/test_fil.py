@@ -437,6 +437,17 @@ async def test_the_paper_scenario_is_flown_to_b_through_the_real_firmware(tmp_pa
     assert (result.folder / "cf2.log").is_file() and (result.folder / "topview.png").is_file()
 
 
+async def _fly_through_cf2(scenario, tmp_path, what: str):
+    """The scenario flown by run_demo through cf2 with the oracle; asserts it succeeded."""
+    result = await run_demo(
+        scenario, None, runs_root=tmp_path, name="fil", firmware=fil_support.cf2_build().exe
+    )
+    o = result.outcome
+    fil_log(f"{what} through cf2: completed {result.report.completed}, crash {o.crashed}")
+    assert result.ok, (o, result.report.drones[0].result if result.report.drones else None)
+    return result
+
+
 async def test_a_flight_heading_beyond_90_degrees_holds(tmp_path):
     """Straight ahead at yaw -140 degrees (as after the guard has turned the
     drone round): the SITL's Kalman filter took the external pose's attitude
@@ -449,12 +460,7 @@ async def test_a_flight_heading_beyond_90_degrees_holds(tmp_path):
     scenario = dataclasses.replace(
         EMPTY, name="heading-140", start=(*start, yaw), waypoints=(goal,)
     ).validate()
-    result = await run_demo(
-        scenario, None, runs_root=tmp_path, name="fil", firmware=fil_support.cf2_build().exe
-    )
-    o = result.outcome
-    fil_log(f"heading -140 through cf2: completed {result.report.completed}, crash {o.crashed}")
-    assert result.ok, (o, result.report.drones[0].result if result.report.drones else None)
+    result = await _fly_through_cf2(scenario, tmp_path, "heading -140")
     resets = (result.folder / "cf2.log").read_text().count("State out of bounds")
     assert resets <= 1, f"the Kalman filter reset {resets} times (once is the boot's)"
 
@@ -471,13 +477,8 @@ async def test_the_guard_told_of_the_furniture_flies_round_a_desk_through_the_re
     scenario = dataclasses.replace(
         EMPTY, name="desk", distractors=(*EMPTY.distractors, desk)
     ).validate()
-    result = await run_demo(
-        scenario, None, runs_root=tmp_path, name="fil", firmware=fil_support.cf2_build().exe
-    )
-    o = result.outcome
-    fil_log(f"desk through cf2: completed {result.report.completed}, crash {o.crashed}")
-    assert result.ok, (o, result.report.drones[0].result if result.report.drones else None)
-    assert not o.crashed
+    result = await _fly_through_cf2(scenario, tmp_path, "desk")
+    assert not result.outcome.crashed
 
 
 async def test_cf2_dies_with_a_killed_parent(tmp_path):
