@@ -53,7 +53,7 @@ void planner_config_default(planner_config_t *cfg) {
   cfg->clearance_m = 0.25f; /* 0.065 m of drone and propellers, 0.185 m margin */
   cfg->gate_m = 0.3f;
   cfg->k_stop = 1.0f;
-  cfg->memory_ms = 4000;
+  cfg->memory_ms = 15000;
   cfg->release_ms = 500;
   cfg->forget_frames = 3;
   cfg->fence_x_min = 0.0f; /* no fence */
@@ -324,8 +324,15 @@ static float wrap_deg(float a) {
 /* Surface distances (m) that map to risk 0 and risk 1 (telemetry only). */
 #define GUARD_RISK_FAR_M 2.5f
 #define GUARD_RISK_NEAR_M 0.5f
-/* A box edge this close to the image border (px) counts as cut by it. */
+/* A box edge this close to the image border (px) counts as cut by it. The
+ * top and bottom take more: a detector's edges are a few px off, and a cut
+ * top or bottom taken for a whole one ranges by the height an obstacle far
+ * beyond where it is (with 0.5 px, 3 px of jitter on each edge put discs
+ * 0.2-0.5 m behind obstacles seen close). The sides do not: 4 px there
+ * centred the learned detector's boxes of a large obstacle seen head-on
+ * from an edge they did not reach, and it was hit. */
 #define GUARD_EDGE_PX 0.5f
+#define GUARD_EDGE_V_PX 4.0f
 /* In-view test for forgetting: inside the view by this much, and a disc
  * surface between these distances (nearer, its base may be out of view). */
 #define GUARD_VIEW_INSET_DEG 10.0f
@@ -450,7 +457,7 @@ static void place(const planner_config_t *cfg, int cls, float xm, float ym,
   const float bh = maxf(yM - ym, 1.0f);
   const bool cut_left = xm <= GUARD_EDGE_PX;
   const bool cut_right = xM >= img_w - GUARD_EDGE_PX;
-  const bool cut_vertical = ym <= GUARD_EDGE_PX || yM >= img_h - GUARD_EDGE_PX;
+  const bool cut_vertical = ym <= GUARD_EDGE_V_PX || yM >= img_h - GUARD_EDGE_V_PX;
   const float range_w = f * width / bw;
   const float range_h = f * cfg->class_height[cls] / bh;
   /* The height first: a box's width changes with the obstacle's rotation
@@ -547,11 +554,18 @@ static void guard_observe_box(planner_t *p, int cls, float xm, float ym, float x
     return; /* furniture or the walls: the map has it already */
   }
   /* Cut by a side and by the top or bottom, a box ranges nothing well (the
-   * drone is beside the obstacle, or close to it): it keeps a disc it
-   * matches alive, where it is. */
+   * drone is beside the obstacle, or close to it; both ranges are too far):
+   * it keeps a disc it matches alive, where it is. Cut by one side only (the
+   * drone is beside it), it places no new disc: such discs lay 0.2-0.4 m
+   * behind the obstacle and, remembered, blocked free ways. One filling the
+   * view still does: something is right in front. */
   const bool cut_side = xm <= GUARD_EDGE_PX || xM >= img_w - GUARD_EDGE_PX;
-  const bool cut_vertical = ym <= GUARD_EDGE_PX || yM >= img_h - GUARD_EDGE_PX;
+  const bool cut_vertical = ym <= GUARD_EDGE_V_PX || yM >= img_h - GUARD_EDGE_V_PX;
   planner_disc_t *d;
+  const bool fills_view = xm <= GUARD_EDGE_PX && xM >= img_w - GUARD_EDGE_PX;
+  if (match < 0 && cut_side && cut_vertical && !fills_view) {
+    return;
+  }
   if (match >= 0 && cut_side && cut_vertical) {
     d = &g->discs[match];
     d->seen_ms = capture_ms;

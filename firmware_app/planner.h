@@ -25,13 +25,16 @@
  *          and when two obstacles make one box; its height does not); from
  *          the width instead when the box touches the image's top or bottom,
  *          and the smaller of the two when it touches both the top or bottom
- *          and a side. Either is a depth along the camera's axis, which a
- *          pinhole camera sizes things by: the range is it over cos of the
+ *          and a side (a top or bottom within 4 px of the border counts as
+ *          cut: a detector's edges are a few px off). Either is a depth along the
+ *          camera's axis, which a pinhole camera sizes things by: the range is it over cos of the
  *          bearing of the box's centre (30 deg off the axis, 15 % further).
  *          A box cut by one side edge is centred from its visible edge and
  *          the class's angular half-width. A box cut by a side and by the top
  *          or bottom ranges nothing well (the drone is beside or close to
- *          the obstacle): it keeps a disc it matches alive, where it is.
+ *          the obstacle): it keeps a disc it matches alive, where it is;
+ *          unmatched, it places a new one only if it fills the view (cut by
+ *          both sides: something is right in front), not from beside.
  *  [guard] the obstacle is a disc: centre range + (width + depth) / pi
  *          along the box's bearing (the box ranges the nearest edge; the
  *          centre lies half the depth beyond it face-on, half the diagonal
@@ -48,7 +51,8 @@
  *          refines it is placed as that class. A disc whose centre falls
  *          inside the radius of the one just refined or added is the same
  *          obstacle placed twice, and is dropped. A disc is
- *          forgotten memory_ms after it was last seen, or after
+ *          forgotten memory_ms (15 s) after it was last seen (4 s forgot
+ *          obstacles beside a drone that had turned away from them), or after
  *          forget_frames frames with no obstacle at all while it stood well
  *          inside the view (a false alarm); a frame reports only its best box,
  *          so a box elsewhere says nothing of the other discs.

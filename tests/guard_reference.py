@@ -40,7 +40,8 @@ MAX_WAYPOINTS = 16
 # states only in words.
 RISK_FAR_M = 2.5
 RISK_NEAR_M = 0.5
-EDGE_PX = 0.5  # a box edge this close to the border counts as cut
+EDGE_PX = 0.5  # a side edge this close to the border counts as cut
+EDGE_V_PX = 4.0  # ... a top or bottom edge this close
 VIEW_INSET_DEG = 10.0  # "well inside the view"
 VIEW_NEAR_M = 0.4
 VIEW_FAR_M = 3.0
@@ -78,7 +79,7 @@ class GuardConfig:
     clearance_m: float = 0.25
     gate_m: float = 0.3
     k_stop: float = 1.0
-    memory_ms: int = 4000
+    memory_ms: int = 15000
     release_ms: int = 500
     forget_frames: int = 3
     fence_x_min: float = 0.0  # no fence
@@ -369,13 +370,13 @@ class GuardPlanner:
         for value, edge, what in (
             (xm, EDGE_PX, "cut left"),
             (xM, img_w - EDGE_PX, "cut right"),
-            (ym, EDGE_PX, "cut top"),
-            (yM, img_h - EDGE_PX, "cut bottom"),
+            (ym, EDGE_V_PX, "cut top"),
+            (yM, img_h - EDGE_V_PX, "cut bottom"),
         ):
             m.note_input(value, edge, what)
         cut_left = xm <= EDGE_PX
         cut_right = xM >= img_w - EDGE_PX
-        cut_vertical = ym <= EDGE_PX or yM >= img_h - EDGE_PX
+        cut_vertical = ym <= EDGE_V_PX or yM >= img_h - EDGE_V_PX
         range_w = f * width / bw
         range_h = f * cfg.class_height[cls] / bh
         # The height first: a box's width changes with the obstacle's turn.
@@ -440,7 +441,12 @@ class GuardPlanner:
             self.covers.add("known_ground_dropped")
             return
         cut_side = xm <= EDGE_PX or xM >= img_w - EDGE_PX
-        cut_vertical = ym <= EDGE_PX or yM >= img_h - EDGE_PX
+        cut_vertical = ym <= EDGE_V_PX or yM >= img_h - EDGE_V_PX
+        fills_view = xm <= EDGE_PX and xM >= img_w - EDGE_PX
+        if match < 0 and cut_side and cut_vertical and not fills_view:
+            # Beside an obstacle: ranges nothing well, places nothing.
+            self.covers.add("cut_box_places_nothing")
+            return
         if match >= 0 and cut_side and cut_vertical:
             # Ranges nothing well: keeps the disc it matches alive, in place.
             d = self.discs[match]

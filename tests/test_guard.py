@@ -78,6 +78,7 @@ BEHAVIOURS = {
     "keepout_off_target_inside",
     "known_ground_dropped",
     "cut_box_keeps_disc",
+    "cut_box_places_nothing",
     # waypoints and refusals
     "waypoint_reached",
     "final_reached",
