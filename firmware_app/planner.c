@@ -421,6 +421,7 @@ static float disc_radius(const planner_config_t *cfg, int cls) {
   const float d = cfg->class_depth[cls];
   return 0.5f * sqrtf(w * w + d * d);
 }
+
 /* Empty frame: a disc well inside the view that is not seen again is a
  * false alarm (or gone) after forget_frames such frames. */
 static void guard_observe_none(planner_t *p, float img_w, const planner_pose_t *cam) {
@@ -445,9 +446,25 @@ static void guard_observe_none(planner_t *p, float img_w, const planner_pose_t *
   }
 }
 
+/* Which of the image's borders a box touches. */
+typedef struct {
+  bool left, right;
+  bool vertical; /* the top or the bottom */
+} box_cuts_t;
+
+static box_cuts_t box_cuts(float xm, float ym, float xM, float yM, float img_w,
+                           float img_h) {
+  const box_cuts_t cut = {
+      .left = xm <= GUARD_EDGE_PX,
+      .right = xM >= img_w - GUARD_EDGE_PX,
+      .vertical = ym <= GUARD_EDGE_V_PX || yM >= img_h - GUARD_EDGE_V_PX,
+  };
+  return cut;
+}
+
 /* Where a box puts an obstacle of class cls: the centre, world frame. */
 static void place(const planner_config_t *cfg, int cls, float xm, float ym,
-                  float xM, float yM, float img_w, float img_h,
+                  float xM, float yM, float img_w, box_cuts_t cut,
                   const planner_pose_t *cam, float *ox, float *oy, float *range_out) {
   const float f = cfg->focal_px;
   const float c = 0.5f * img_w;
@@ -455,18 +472,15 @@ static void place(const planner_config_t *cfg, int cls, float xm, float ym,
   /* Boxes are at least a pixel: a degenerate one must not give range 0. */
   const float bw = maxf(xM - xm, 1.0f);
   const float bh = maxf(yM - ym, 1.0f);
-  const bool cut_left = xm <= GUARD_EDGE_PX;
-  const bool cut_right = xM >= img_w - GUARD_EDGE_PX;
-  const bool cut_vertical = ym <= GUARD_EDGE_V_PX || yM >= img_h - GUARD_EDGE_V_PX;
   const float range_w = f * width / bw;
   const float range_h = f * cfg->class_height[cls] / bh;
   /* The height first: a box's width changes with the obstacle's rotation
    * (a large seen end-on is half as wide) and when two obstacles side by
    * side make one box; its height does neither. */
   float range;
-  if (!cut_vertical) {
+  if (!cut.vertical) {
     range = range_h;
-  } else if (!cut_left && !cut_right) {
+  } else if (!cut.left && !cut.right) {
     range = range_w;
   } else {
     range = minf(range_w, range_h); /* both cut: both overestimate */
@@ -479,9 +493,9 @@ static void place(const planner_config_t *cfg, int cls, float xm, float ym,
 
   float bearing; /* deg, + left, of the obstacle's centre */
   const float half_angle = atanf(0.5f * width / range) * RAD_TO_DEG;
-  if (cut_left && !cut_right) {
+  if (cut.left && !cut.right) {
     bearing = atanf((c - xM) / f) * RAD_TO_DEG + half_angle;
-  } else if (cut_right && !cut_left) {
+  } else if (cut.right && !cut.left) {
     bearing = atanf((c - xm) / f) * RAD_TO_DEG - half_angle;
   } else {
     bearing = seen * RAD_TO_DEG;
@@ -539,8 +553,9 @@ static void guard_observe_box(planner_t *p, int cls, float xm, float ym, float x
                               uint32_t capture_ms, const planner_pose_t *cam) {
   const planner_config_t *cfg = &p->cfg;
   planner_guard_t *g = &p->guard;
+  const box_cuts_t cut = box_cuts(xm, ym, xM, yM, img_w, img_h);
   float ox, oy, range;
-  place(cfg, cls, xm, ym, xM, yM, img_w, img_h, cam, &ox, &oy, &range);
+  place(cfg, cls, xm, ym, xM, yM, img_w, cut, cam, &ox, &oy, &range);
   int match = associate(g, ox, oy, 0.3f + 0.15f * range);
   int keep = cls;
   if (match >= 0 && cfg->class_width[g->discs[match].cls] > cfg->class_width[cls]) {
@@ -548,7 +563,7 @@ static void guard_observe_box(planner_t *p, int cls, float xm, float ym, float x
      * a narrower class; the disc keeps the widest class it was seen as, and
      * the box is placed as that class. */
     keep = g->discs[match].cls;
-    place(cfg, keep, xm, ym, xM, yM, img_w, img_h, cam, &ox, &oy, &range);
+    place(cfg, keep, xm, ym, xM, yM, img_w, cut, cam, &ox, &oy, &range);
   }
   if (known_ground(cfg, ox, oy, GUARD_KNOWN_INSET_M)) {
     return; /* furniture or the walls: the map has it already */
@@ -559,18 +574,16 @@ static void guard_observe_box(planner_t *p, int cls, float xm, float ym, float x
    * drone is beside it), it places no new disc: such discs lay 0.2-0.4 m
    * behind the obstacle and, remembered, blocked free ways. One filling the
    * view still does: something is right in front. */
-  const bool cut_side = xm <= GUARD_EDGE_PX || xM >= img_w - GUARD_EDGE_PX;
-  const bool cut_vertical = ym <= GUARD_EDGE_V_PX || yM >= img_h - GUARD_EDGE_V_PX;
   planner_disc_t *d;
-  const bool fills_view = xm <= GUARD_EDGE_PX && xM >= img_w - GUARD_EDGE_PX;
-  if (match < 0 && cut_side && cut_vertical && !fills_view) {
-    return;
-  }
-  if (match >= 0 && cut_side && cut_vertical) {
+  const bool cut_badly = cut.vertical && (cut.left || cut.right);
+  if (cut_badly && match >= 0) {
     d = &g->discs[match];
     d->seen_ms = capture_ms;
     d->misses = 0;
     return;
+  }
+  if (cut_badly && !(cut.left && cut.right)) {
+    return; /* from beside: nothing new */
   }
   if (match >= 0) {
     d = &g->discs[match];
@@ -680,6 +693,32 @@ static float sweep(const guard_view_t *v, int n, float goal, int side, float *h)
   return 360.0f;
 }
 
+/* A half-plane the speed must stop short of: a wall of the fence or a
+ * keep-out, its distance (m, <= 0 beyond it) and unit normal. */
+typedef struct {
+  float d, nx, ny;
+} guard_plane_t;
+
+/* Adds the half-plane (d, nx, ny), normal at world bearing deg, seen from
+ * (x, y): it caps the speed, and blocks the headings that would reach it
+ * within the look-ahead, an interval of acos(d / look) about the normal (a
+ * half-plane and more from beyond it). */
+static void add_half_plane(guard_plane_t *planes, int *n_planes, guard_view_t *v, int *n,
+                           guard_plane_t plane, float bearing, float look, float x,
+                           float y) {
+  planes[(*n_planes)++] = plane;
+  if (plane.d >= look) {
+    return;
+  }
+  guard_view_t *w = &v[(*n)++];
+  w->bearing = bearing;
+  w->half = plane.d > 0.0f ? acosf(plane.d / look) * RAD_TO_DEG : 100.0f;
+  w->dist = 0.0f;
+  w->radius = -1.0f; /* a half-plane: no free run to a disc */
+  w->cx = x;
+  w->cy = y;
+}
+
 static int guard_tick(planner_t *p, uint32_t now_ms, float x, float y,
                       float yaw_deg, planner_output_t *out) {
   planner_guard_t *g = &p->guard;
@@ -746,11 +785,9 @@ static int guard_tick(planner_t *p, uint32_t now_ms, float x, float y,
     }
   }
 
-  /* Half-planes the speed must stop short of: the fence's walls and the
-   * keep-outs, each as its distance (<= 0 beyond it) and unit normal. */
-  float plane_d[4 + PLANNER_KEEPOUTS], plane_nx[4 + PLANNER_KEEPOUTS],
-      plane_ny[4 + PLANNER_KEEPOUTS];
-  int planes = 0;
+  /* The fence's walls and the keep-outs. */
+  guard_plane_t planes[4 + PLANNER_KEEPOUTS];
+  int n_planes = 0;
   const float look = minf(cfg->fence_m, dist);
 
   /* The fence: each wall nearer than the look-ahead blocks the headings that
@@ -772,19 +809,8 @@ static int guard_tick(planner_t *p, uint32_t now_ms, float x, float y,
     d4[2] = x - cfg->fence_x_min;
     d4[3] = cfg->fence_y_max - y;
     for (int k = 0; k < 4; k++) {
-      plane_d[planes] = d4[k];
-      plane_nx[planes] = nx4[k];
-      plane_ny[planes++] = ny4[k];
-      if (d4[k] >= look) {
-        continue;
-      }
-      guard_view_t *w = &v[n++];
-      w->bearing = normal4[k];
-      w->half = d4[k] > 0.0f ? acosf(d4[k] / look) * RAD_TO_DEG : 100.0f;
-      w->dist = 0.0f;
-      w->radius = -1.0f; /* a wall: no free run to a disc */
-      w->cx = x;
-      w->cy = y;
+      const guard_plane_t wall = {d4[k], nx4[k], ny4[k]};
+      add_half_plane(planes, &n_planes, v, &n, wall, normal4[k], look, x, y);
     }
   }
 
@@ -795,7 +821,7 @@ static int guard_tick(planner_t *p, uint32_t now_ms, float x, float y,
   /* A box farther (on either axis) than both the look-ahead and the free run
    * that could cap the speed changes nothing: skipped before the square root. */
   float no_effect_m = cfg->v_max / cfg->k_stop + GUARD_FENCE_STOP_M;
-  no_effect_m = no_effect_m > look ? no_effect_m : look;
+  no_effect_m = maxf(look, no_effect_m);
   for (int k = 0; k < PLANNER_KEEPOUTS; k++) {
     const float *b = &cfg->keepout[4 * k];
     /* Plain comparisons, the most likely first: most boxes are far. */
@@ -838,19 +864,8 @@ static int guard_tick(planner_t *p, uint32_t now_ms, float x, float y,
       ny = into_y[s];
       bearing = into_deg[s];
     }
-    plane_d[planes] = d;
-    plane_nx[planes] = nx;
-    plane_ny[planes++] = ny;
-    if (d >= look) {
-      continue;
-    }
-    guard_view_t *w = &v[n++];
-    w->bearing = bearing;
-    w->half = d > 0.0f ? acosf(d / look) * RAD_TO_DEG : 100.0f;
-    w->dist = 0.0f;
-    w->radius = -1.0f; /* a half-plane: no free run to a disc */
-    w->cx = x;
-    w->cy = y;
+    const guard_plane_t side = {d, nx, ny};
+    add_half_plane(planes, &n_planes, v, &n, side, bearing, look, x, y);
   }
 
   float heading = goal;
@@ -909,12 +924,11 @@ static int guard_tick(planner_t *p, uint32_t now_ms, float x, float y,
    * or away from it the run is huge or infinite, the same speed either way,
    * so the test on cos decides nothing (the reference computes it with cos
    * floored at 1e-6). */
-  for (int k = 0; k < planes; k++) {
-    const float c = ux * plane_nx[k] + uy * plane_ny[k];
+  for (int k = 0; k < n_planes; k++) {
+    const float c = ux * planes[k].nx + uy * planes[k].ny;
     if (c > 0.0f) {
-      const float ahead = (plane_d[k] > 0.0f ? plane_d[k] : 0.0f) - GUARD_FENCE_STOP_M * c;
-      const float r = ahead > 0.0f ? ahead / c : 0.0f;
-      run = r < run ? r : run;
+      const float ahead = maxf(0.0f, planes[k].d) - GUARD_FENCE_STOP_M * c;
+      run = minf(run, ahead > 0.0f ? ahead / c : 0.0f);
     }
   }
   const float align = maxf(0.0f, cosf(error / RAD_TO_DEG));
