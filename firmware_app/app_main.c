@@ -91,6 +91,7 @@ static float pVMax;
 static float pMarginPx;
 static uint8_t pMode;
 static float pClearance;
+static float pNewScore;
 static float pFenceX0, pFenceX1, pFenceY0, pFenceY1, pFenceM;
 static float pKeepout[4 * PLANNER_KEEPOUTS]; /* ko<k>_x0, _x1, _y0, _y1 */
 static float pHeight;
@@ -137,6 +138,7 @@ static void paramsFromConfig(void) {
   pMarginPx = sm.planner.cfg.margin_px;
   pMode = (uint8_t)sm.planner.cfg.mode;
   pClearance = sm.planner.cfg.clearance_m;
+  pNewScore = sm.planner.cfg.new_score;
   pFenceX0 = sm.planner.cfg.fence_x_min;
   pFenceX1 = sm.planner.cfg.fence_x_max;
   pFenceY0 = sm.planner.cfg.fence_y_min;
@@ -197,6 +199,7 @@ static void applyParams(void) {
   pcfg.margin_px = pMarginPx;
   pcfg.mode = pMode;
   pcfg.clearance_m = pClearance;
+  pcfg.new_score = pNewScore;
   pcfg.fence_x_min = pFenceX0;
   pcfg.fence_x_max = pFenceX1;
   pcfg.fence_y_min = pFenceY0;
@@ -225,6 +228,7 @@ static void applyParams(void) {
   revertFloat("margin_px", &pMarginPx, sm.planner.cfg.margin_px);
   revertUint8("mode", &pMode, (uint8_t)sm.planner.cfg.mode);
   revertFloat("clearance", &pClearance, sm.planner.cfg.clearance_m);
+  revertFloat("new_score", &pNewScore, sm.planner.cfg.new_score);
   revertFloat("fence_x0", &pFenceX0, sm.planner.cfg.fence_x_min);
   revertFloat("fence_x1", &pFenceX1, sm.planner.cfg.fence_x_max);
   revertFloat("fence_y0", &pFenceY0, sm.planner.cfg.fence_y_min);
@@ -519,6 +523,9 @@ PARAM_ADD_WITH_CALLBACK(PARAM_FLOAT, margin_px, &pMarginPx, onParamChanged)
 PARAM_ADD_WITH_CALLBACK(PARAM_UINT8, mode, &pMode, onParamChanged)
 /* Guard mode: the drone's radius plus a margin kept from obstacles, m. */
 PARAM_ADD_WITH_CALLBACK(PARAM_FLOAT, clearance, &pClearance, onParamChanged)
+/* Guard mode: a detection scoring less places no new obstacle; it only
+ * refines one it matches (the detector's false alarms score low), [0, 1]. */
+PARAM_ADD_WITH_CALLBACK(PARAM_FLOAT, new_score, &pNewScore, onParamChanged)
 /* Guard mode: the flight area, world frame, m (x0 >= x1: no fence, the
  * default). Headings that would leave it within fence_m are avoided. */
 PARAM_ADD_WITH_CALLBACK(PARAM_FLOAT, fence_x0, &pFenceX0, onParamChanged)

@@ -56,6 +56,7 @@ void planner_config_default(planner_config_t *cfg) {
   cfg->memory_ms = 15000;
   cfg->release_ms = 500;
   cfg->forget_frames = 3;
+  cfg->new_score = 0.6f;
   cfg->fence_x_min = 0.0f; /* no fence */
   cfg->fence_x_max = 0.0f;
   cfg->fence_y_min = 0.0f;
@@ -76,6 +77,7 @@ static int guard_config_check(const planner_config_t *cfg) {
             in_range(cfg->k_stop, 0.01f, 100.0f) && cfg->memory_ms >= 1 &&
             cfg->memory_ms <= 600000 && cfg->release_ms <= 60000 &&
             cfg->forget_frames >= 1 && cfg->forget_frames <= 100 &&
+            in_range(cfg->new_score, 0.0f, 1.0f) &&
             in_range(cfg->fence_x_min, -1000.0f, 1000.0f) &&
             in_range(cfg->fence_x_max, -1000.0f, 1000.0f) &&
             in_range(cfg->fence_y_min, -1000.0f, 1000.0f) &&
@@ -549,7 +551,7 @@ static bool known_ground(const planner_config_t *cfg, float x, float y, float r)
 }
 
 static void guard_observe_box(planner_t *p, int cls, float xm, float ym, float xM,
-                              float yM, float img_w, float img_h,
+                              float yM, float img_w, float img_h, float score,
                               uint32_t capture_ms, const planner_pose_t *cam) {
   const planner_config_t *cfg = &p->cfg;
   planner_guard_t *g = &p->guard;
@@ -584,6 +586,9 @@ static void guard_observe_box(planner_t *p, int cls, float xm, float ym, float x
   }
   if (cut_badly && !(cut.left && cut.right)) {
     return; /* from beside: nothing new */
+  }
+  if (match < 0 && score < cfg->new_score) {
+    return; /* a weak box: the detector's false alarms score low */
   }
   if (match >= 0) {
     d = &g->discs[match];
@@ -630,7 +635,8 @@ static void guard_observe_box(planner_t *p, int cls, float xm, float ym, float x
 }
 
 int planner_observe(planner_t *p, int cls, float xm, float ym, float xM,
-                    float yM, float img_w, float img_h, uint32_t capture_ms) {
+                    float yM, float img_w, float img_h, float score,
+                    uint32_t capture_ms) {
   if (cls == PLANNER_CLASS_NONE) {
     if (p->cfg.mode == PLANNER_MODE_PAPER) {
       planner_observe_none(p);
@@ -645,7 +651,7 @@ int planner_observe(planner_t *p, int cls, float xm, float ym, float xM,
   }
   const float v[] = {xm, ym, xM, yM, img_w, img_h};
   if (cls < 0 || cls >= PLANNER_CLASSES || !finite_all(v, 6) || xM < xm ||
-      yM < ym || !(img_w >= 1.0f) || !(img_h >= 1.0f)) {
+      yM < ym || !(img_w >= 1.0f) || !(img_h >= 1.0f) || !in_range(score, 0.0f, 1.0f)) {
     return PLANNER_ERR_INVALID;
   }
   if (p->cfg.mode == PLANNER_MODE_PAPER) {
@@ -655,7 +661,7 @@ int planner_observe(planner_t *p, int cls, float xm, float ym, float xM,
   if (!pose_at(&p->guard, capture_ms, &cam)) {
     return PLANNER_OK; /* no pose yet: nowhere to put it */
   }
-  guard_observe_box(p, cls, xm, ym, xM, yM, img_w, img_h, capture_ms, &cam);
+  guard_observe_box(p, cls, xm, ym, xM, yM, img_w, img_h, score, capture_ms, &cam);
   return PLANNER_OK;
 }
 

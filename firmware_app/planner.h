@@ -45,7 +45,14 @@
  *          pose history (planner_record_pose) - latency compensation.
  *  [guard] a memory of PLANNER_MEMORY_SLOTS discs: a detection within
  *          0.3 m + 0.15 x range of a disc's centre refines it (half-way), else
- *          takes a free slot or the one seen least recently. A disc keeps the
+ *          takes a free slot or the one seen least recently. Only a box
+ *          scoring new_score (0.6) or more places a new disc; one below it
+ *          (but above the detector's threshold, which the OCU applies) only
+ *          refines a disc it matches and keeps it alive: the learned
+ *          detector's false alarms on furniture score low (in benchmark
+ *          flights 45 % of its boxes at 0.5-0.6 were on nothing, 24 % at
+ *          0.6-0.7, 3 % above), and each had taken a slot and blocked a way.
+ *          A disc keeps the
  *          widest class it was seen as (a detector calls a wide obstacle seen
  *          up close, cut by the image edge, a narrower class), and a box that
  *          refines it is placed as that class. A disc whose centre falls
@@ -181,6 +188,7 @@ typedef struct {
   uint32_t memory_ms;  /* a disc not seen for this long is forgotten */
   uint32_t release_ms; /* the target's bearing free this long releases the side */
   uint32_t forget_frames; /* empty frames with a disc in view that drop it */
+  float new_score;     /* a box scoring less places no new disc, [0, 1] */
   /* The flight area, world frame, m: a heading that would leave it within
    * fence_m is blocked as a disc's are. fence_x_min >= fence_x_max: none. */
   float fence_x_min, fence_x_max, fence_y_min, fence_y_max;
@@ -284,14 +292,16 @@ int planner_step(planner_t *p, float x, float y, float yaw_deg,
 
 /* The calls the state machine makes, in either mode. */
 
-/* A processed frame: cls PLANNER_CLASS_NONE (the box is ignored) or
- * 0 .. PLANNER_CLASSES - 1 with its box; img_w, img_h the image size, px;
- * capture_ms the frame's capture time on the drone's clock. The paper mode
- * calls planner_observe_none or planner_observe_box. Returns
- * PLANNER_ERR_INVALID, changing nothing, for an unknown class, a non-finite
- * value, an inverted box or an image under 1 px. */
+/* A processed frame: cls PLANNER_CLASS_NONE (the box and score are ignored)
+ * or 0 .. PLANNER_CLASSES - 1 with its box; img_w, img_h the image size, px;
+ * score the detector's, in [0, 1] (the guard's new_score reads it); capture_ms
+ * the frame's capture time on the drone's clock. The paper mode calls
+ * planner_observe_none or planner_observe_box. Returns PLANNER_ERR_INVALID,
+ * changing nothing, for an unknown class, a non-finite value, an inverted
+ * box, an image under 1 px or a score outside [0, 1]. */
 int planner_observe(planner_t *p, int cls, float xm, float ym, float xM,
-                    float yM, float img_w, float img_h, uint32_t capture_ms);
+                    float yM, float img_w, float img_h, float score,
+                    uint32_t capture_ms);
 
 /* Keeps the pose estimate at now_ms for latency compensation, at most one
  * every PLANNER_HISTORY_PERIOD_MS; a non-finite pose is ignored. Call it

@@ -251,7 +251,7 @@ static bool handle_detection(sm_t *sm, uint32_t now_ms,
                         (int32_t)(capture_ms - sm->level_since_ms) < 0));
   if (!from_climb &&
       planner_observe(&sm->planner, det->obstacle_class, det->xm, det->ym, det->xM,
-                      det->yM, (float)det->img_w, (float)det->img_h,
+                      det->yM, (float)det->img_w, (float)det->img_h, det->score,
                       capture_ms) != PLANNER_OK) {
     return false; /* cannot happen after the decoder's checks; never fly on it */
   }

@@ -153,6 +153,7 @@ class PlannerConfig:
     memory_ms: int
     release_ms: int
     forget_frames: int
+    new_score: float  # a box scoring less places no new obstacle (refines one only)
     # The flight area (m, world): x_min >= x_max means none.
     fence_x_min: float
     fence_x_max: float
@@ -235,11 +236,14 @@ class Planner:
         img_w: float = 324.0,
         img_h: float = 244.0,
         capture_ms: int = 0,
+        score: float = 1.0,
     ) -> None:
-        """cls: a class number or lib.PLANNER_CLASS_NONE."""
-        rc = lib.planner_observe(self._p, cls, *box, img_w, img_h, capture_ms & 0xFFFFFFFF)
+        """cls: a class number or lib.PLANNER_CLASS_NONE; score: the detector's, [0, 1]."""
+        rc = lib.planner_observe(self._p, cls, *box, img_w, img_h, score, capture_ms & 0xFFFFFFFF)
         if rc != 0:
-            raise ValueError(f"invalid observation: class {cls}, box {box} in {img_w}x{img_h}")
+            raise ValueError(
+                f"invalid observation: class {cls}, box {box} in {img_w}x{img_h}, score {score}"
+            )
 
     def record_pose(self, now_ms: int, x: float, y: float, yaw_deg: float) -> None:
         lib.planner_record_pose(self._p, now_ms & 0xFFFFFFFF, x, y, yaw_deg)

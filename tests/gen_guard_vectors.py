@@ -145,14 +145,15 @@ class Scenario:
         cls: int,
         box: tuple[float, float, float, float] = (0.0, 0.0, 0.0, 0.0),
         img: tuple[float, float] = (IMG_W, IMG_H),
+        score: float = 0.9,  # a confident detection (1.0, nudged, would leave [0, 1])
     ) -> int:
-        rc = self.ref.observe(cls, *box, *img, t)
+        rc = self.ref.observe(cls, *box, *img, score, t)
         self.calls.append(
             {
                 "op": "observe",
                 "t": u32(t),
                 "cls": cls,
-                "args": [*box, *img],
+                "args": [*box, *img, score],
                 "rc": rc,
                 "discs": self._discs(),
             }
@@ -560,6 +561,23 @@ def widest_class(seed: int) -> Scenario:
     return sc
 
 
+def weak_box(seed: int) -> Scenario:
+    """Boxes scoring under new_score (0.6) place nothing: the drone flies on
+    straight. A strong one places the disc; weak ones then refine it and keep
+    it alive, so it is still avoided."""
+    sc = Scenario("weak_box", [(4.0, 0.0)], seed=seed, must=("weak_box_places_nothing", "refined"))
+    ob = Obstacle(2.6, 0.1)
+    for k in range(12):
+        pose = (0.02 * k, 0.0, 0.0)
+        sc.pose(u32(sc.t - 50), *pose)
+        sc.pose(sc.t, *pose)
+        _, box = sc.camera([ob], pose, 0.5)
+        sc.observe(u32(sc.t - 50), 0, box, score=0.9 if k == 4 else 0.3)
+        sc.tick(sc.t, *pose)
+        sc.t = u32(sc.t + 100)
+    return sc
+
+
 def second_obstacle(seed: int) -> Scenario:
     """Two obstacles offset either side of the line: both are remembered and
     steered round."""
@@ -749,6 +767,8 @@ def invalid_inputs(seed: int) -> Scenario:
     ]
     for cls_bad, box_bad, img in bad:
         sc.observe(u32(sc.t - 20), cls_bad, box_bad, img)
+    for score in (nan, -0.01, 1.01, inf):
+        sc.observe(u32(sc.t - 20), 0, box, (IMG_W, IMG_H), score)
     # An empty frame without an image size: nothing can be said of the view.
     sc.observe(u32(sc.t - 20), CLASS_NONE, (0.0, 0.0, 0.0, 0.0), (nan, nan))
     sc.observe(u32(sc.t - 20), CLASS_NONE, (0.0, 0.0, 0.0, 0.0), (0.0, IMG_H))
@@ -863,6 +883,7 @@ SCENARIOS = [
     (yaw_wrap, 9),
     (association, 10),
     (widest_class, 21),
+    (weak_box, 40),
     (second_obstacle, 11),
     (memory_expiry, 12),
     (forget_in_view, 13),

@@ -82,6 +82,7 @@ class GuardConfig:
     memory_ms: int = 15000
     release_ms: int = 500
     forget_frames: int = 3
+    new_score: float = 0.6
     fence_x_min: float = 0.0  # no fence
     fence_x_max: float = 0.0
     fence_y_min: float = 0.0
@@ -309,6 +310,7 @@ class GuardPlanner:
         yM: float,
         img_w: float,
         img_h: float,
+        score: float,
         capture_ms: int,
     ) -> int:
         if cls == CLASS_NONE:
@@ -326,6 +328,7 @@ class GuardPlanner:
             or yM < ym
             or not img_w >= MIN_IMAGE_PX
             or not img_h >= MIN_IMAGE_PX
+            or not 0.0 <= score <= 1.0
         ):
             self.covers.add("observe_invalid")
             return ERR_INVALID
@@ -333,7 +336,7 @@ class GuardPlanner:
         if cam is None:
             self.covers.add("observe_without_pose")
             return OK
-        self._observe_box(cls, xm, ym, xM, yM, img_w, img_h, capture_ms, cam)
+        self._observe_box(cls, xm, ym, xM, yM, img_w, img_h, score, capture_ms, cam)
         return OK
 
     def _observe_none(self, img_w: float, cam: Pose) -> None:
@@ -421,7 +424,7 @@ class GuardPlanner:
                     best, match = dist, i
         return match
 
-    def _observe_box(self, cls, xm, ym, xM, yM, img_w, img_h, capture_ms, cam) -> None:
+    def _observe_box(self, cls, xm, ym, xM, yM, img_w, img_h, score, capture_ms, cam) -> None:
         cfg = self.cfg
         box = (xm, ym, xM, yM, img_w, img_h)
         ox, oy, rng = self._place(cls, *box, cam)
@@ -453,6 +456,11 @@ class GuardPlanner:
             d.seen_ms = u32(capture_ms)
             d.misses = 0
             self.covers.add("cut_box_keeps_disc")
+            return
+        self.margins.note_input(score, cfg.new_score, "new score")
+        if match < 0 and score < cfg.new_score:
+            # A weak box (the detector's false alarms score low) only refines.
+            self.covers.add("weak_box_places_nothing")
             return
         if match >= 0:
             d = self.discs[match]

@@ -47,6 +47,7 @@ BEHAVIOURS = {
     "another_disc",
     "refined",
     "kept_widest_class",
+    "weak_box_places_nothing",
     "duplicate_dropped",
     "replaced_least_recent",
     "expired",
@@ -268,12 +269,13 @@ _any = st.one_of(st.floats(allow_nan=True, allow_infinity=True), _finite)
     cls=st.one_of(st.integers(-3, 10), st.integers(250, 260), st.sampled_from([0, 1, 2, 3])),
     box=st.tuples(_any, _any, _any, _any),
     img=st.tuples(_any, _any),
+    score=st.one_of(st.floats(0.0, 1.0), _any),
 )
-def test_an_invalid_observation_changes_nothing(cls, box, img):
+def test_an_invalid_observation_changes_nothing(cls, box, img, score):
     planner = _guard_planner()
     _seen(planner)
     before = _state(planner)
-    rc = lib.planner_observe(planner._p, cls, *box, *img, 1100)
+    rc = lib.planner_observe(planner._p, cls, *box, *img, score, 1100)
     if rc != lib.PLANNER_OK:
         assert rc == lib.PLANNER_ERR_INVALID
         assert _state(planner) == before
@@ -282,12 +284,16 @@ def test_an_invalid_observation_changes_nothing(cls, box, img):
     with np.errstate(over="ignore"):  # beyond float32's range is inf, as in the C
         img = tuple(float(np.float32(v)) for v in img)
         box = tuple(float(np.float32(v)) for v in box)
+        score = float(np.float32(score))
     valid_image = all(math.isfinite(v) and v >= 1.0 for v in img)
     valid_box = all(math.isfinite(v) for v in box) and box[2] >= box[0] and box[3] >= box[1]
+    valid_score = 0.0 <= score <= 1.0
     if cls == lib.PLANNER_CLASS_NONE:
         assert rc == lib.PLANNER_OK
-    elif not (0 <= cls < lib.PLANNER_CLASSES and valid_image and valid_box):
+    elif not (0 <= cls < lib.PLANNER_CLASSES and valid_image and valid_box and valid_score):
         assert rc == lib.PLANNER_ERR_INVALID
+    else:
+        assert rc == lib.PLANNER_OK
 
 
 @pytest.mark.parametrize("mode", [2, -1, 255])
@@ -389,7 +395,7 @@ def test_guard_outputs_are_finite_and_bounded(script, waypoints):
         elif step[0] == "observe":
             xm, ym, w = step[2]
             capture = (now - step[3]) & 0xFFFFFFFF
-            lib.planner_observe(planner._p, step[1], xm, ym, xm + w, ym + w, *IMG, capture)
+            lib.planner_observe(planner._p, step[1], xm, ym, xm + w, ym + w, *IMG, 1.0, capture)
         else:
             now = (now + step[1]) & 0xFFFFFFFF
             rc, out = _tick(planner, now, step[2], step[3], step[4])

@@ -765,3 +765,28 @@ def test_frames_of_the_climb_do_not_reach_the_guard():
     level = dataclasses.replace(wide, frame_seq=3, age_ms=0)
     assert d.send(level.serialize()) == 0
     assert _discs(d) == 1
+
+
+def test_the_detections_score_reaches_the_guard():
+    """A box scoring under the guard's new_score places no obstacle (the
+    detector's false alarms score low); one above it does, and a weak box
+    of the same obstacle then keeps that one. The state machine hands the
+    DETECTION's score to the planner."""
+    d = Drone(StateMachine(planner=PlannerConfig.default(PlannerMode.GUARD)))
+    gate = d.sm._sm.planner.cfg.new_score
+    assert d.command(CommandKind.TAKEOFF) == 0
+    d.until(lambda d: d.sm.state == State.HOVERING)
+    d.tick(5)
+    box = (140.0, 100.0, 184.0, 144.0)  # a cube about 2 m ahead
+    weak = Detection(1, 0, ObstacleClass.CUBE, gate - 0.1, *box, 324, 244, age_ms=0)
+    assert d.send(weak.serialize()) == 0
+    assert _discs(d) == 0
+    strong = dataclasses.replace(weak, frame_seq=2, score=gate + 0.1)
+    assert d.send(strong.serialize()) == 0
+    assert _discs(d) == 1
+    seen = d.sm._sm.planner.guard.discs[0].seen_ms
+    d.tick(10)
+    again = dataclasses.replace(weak, frame_seq=3)
+    assert d.send(again.serialize()) == 0
+    assert _discs(d) == 1
+    assert d.sm._sm.planner.guard.discs[0].seen_ms > seen  # kept alive by the weak box

@@ -422,7 +422,7 @@ static void mutate_config(fuzz_t *z, planner_config_t *cfg) {
                      &cfg->margin_px, &cfg->risk_min,  &cfg->risk_max,
                      &cfg->target_radius, &cfg->focal_px, &cfg->class_width[0],
                      &cfg->class_depth[1], &cfg->class_height[2], &cfg->clearance_m,
-                     &cfg->gate_m,    &cfg->k_stop};
+                     &cfg->gate_m,    &cfg->k_stop,    &cfg->new_score};
   static const float odd[] = {NAN, INFINITY, -INFINITY, 0.0f, -1.0f, 1.0f, 2.0f};
   static const int32_t modes[] = {-1, 0, 1, 2, INT32_MAX, INT32_MIN};
   static const uint32_t counts[] = {0u, 1u, 100u, 101u, 60000u, 600001u, UINT32_MAX};
@@ -595,11 +595,17 @@ static int observe_random(fuzz_t *z, planner_t *p, bool *valid) {
   const uint32_t capture = r < 7   ? z->planner_now_ms - rnd_below(z, 700)
                            : r < 9 ? z->planner_now_ms + rnd_below(z, 100)
                                    : (uint32_t)rnd(z);
+  /* Mostly a score the decoder passes; now and then one it never would. */
+  static const float odd_scores[] = {NAN, INFINITY, -0.01f, 1.01f, -1e30f};
+  const float score = rnd_below(z, 8) != 0
+                          ? rnd_uniform(z, 0.0f, 1.0f)
+                          : odd_scores[rnd_below(z, sizeof odd_scores / sizeof odd_scores[0])];
   const bool sized = isfinite(img_w) && isfinite(img_h) && img_w >= 1.0f && img_h >= 1.0f;
   *valid = cls == PLANNER_CLASS_NONE ||
            (cls >= 0 && cls < PLANNER_CLASSES && sized && isfinite(box[0]) && isfinite(box[1]) &&
-            isfinite(box[2]) && isfinite(box[3]) && box[2] >= box[0] && box[3] >= box[1]);
-  return planner_observe(p, cls, box[0], box[1], box[2], box[3], img_w, img_h, capture);
+            isfinite(box[2]) && isfinite(box[3]) && box[2] >= box[0] && box[3] >= box[1] &&
+            score >= 0.0f && score <= 1.0f);
+  return planner_observe(p, cls, box[0], box[1], box[2], box[3], img_w, img_h, score, capture);
 }
 
 static void mode_iteration(fuzz_t *z) {

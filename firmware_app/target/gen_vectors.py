@@ -44,6 +44,7 @@ CONFIG_FIELDS = (
     ("memory_ms", "uint"),
     ("release_ms", "uint"),
     ("forget_frames", "uint"),
+    ("new_score", "float"),
     ("fence_x_min", "float"),
     ("fence_x_max", "float"),
     ("fence_y_min", "float"),
@@ -65,7 +66,7 @@ OPS = {
     "box": ("VEC_OP_BOX", 5, False, False, False, False),
     "step": ("VEC_OP_STEP", 3, False, False, False, True),
     "pose": ("VEC_OP_POSE", 3, True, False, False, False),
-    "observe": ("VEC_OP_OBSERVE", 6, True, True, True, False),
+    "observe": ("VEC_OP_OBSERVE", 7, True, True, True, False),
     "tick": ("VEC_OP_TICK", 3, True, False, True, True),
 }
 MAX_WAYPOINTS = 16  # PLANNER_MAX_WAYPOINTS

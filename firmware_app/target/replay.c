@@ -155,7 +155,8 @@ static int run_call(planner_t *p, const vec_call_t *call, planner_output_t *out)
       planner_record_pose(p, call->t_ms, a[0], a[1], a[2]);
       return PLANNER_OK;
     case VEC_OP_OBSERVE:
-      return planner_observe(p, call->cls, a[0], a[1], a[2], a[3], a[4], a[5], call->t_ms);
+      return planner_observe(p, call->cls, a[0], a[1], a[2], a[3], a[4], a[5], a[6],
+                             call->t_ms);
     case VEC_OP_TICK:
       return planner_tick(p, call->t_ms, a[0], a[1], a[2], out);
     default:

@@ -16,7 +16,7 @@ typedef enum {
   VEC_OP_BOX = 1,     /* planner_observe_box(args[0..4]) */
   VEC_OP_STEP = 2,    /* planner_step(args[0..2]), then compare with expect */
   VEC_OP_POSE = 3,    /* planner_record_pose(t_ms, args[0..2]) */
-  VEC_OP_OBSERVE = 4, /* planner_observe(cls, args[0..5], t_ms): compare rc */
+  VEC_OP_OBSERVE = 4, /* planner_observe(cls, args[0..6], t_ms): compare rc */
   VEC_OP_TICK = 5,    /* planner_tick(t_ms, args[0..2]): compare rc, expect */
   VEC_OP_COUNT
 } vec_op_t;
@@ -26,9 +26,9 @@ typedef struct {
   int32_t cls;  /* OBSERVE: the class, or PLANNER_CLASS_NONE */
   uint32_t t_ms; /* POSE, TICK: now_ms; OBSERVE: capture_ms */
   int32_t rc;   /* OBSERVE, TICK: the expected status */
-  /* BOX: xm, ym, xM, yM, img_width; OBSERVE: xm, ym, xM, yM, img_w, img_h;
+  /* BOX: xm, ym, xM, yM, img_width; OBSERVE: xm, ym, xM, yM, img_w, img_h, score;
    * STEP, POSE, TICK: x, y, yaw_deg */
-  float args[6];
+  float args[7];
   planner_output_t expect; /* STEP, TICK */
   /* After the call, when check_discs: the active discs in slot order,
    * x, y, radius each. */
@@ -60,7 +60,7 @@ typedef struct {
   X(risk_min) X(risk_max) X(target_radius) X(mode) X(focal_px) \
   A(class_width, PLANNER_CLASSES) A(class_depth, PLANNER_CLASSES) \
   A(class_height, PLANNER_CLASSES) X(clearance_m) X(gate_m) \
-  X(k_stop) X(memory_ms) X(release_ms) X(forget_frames) X(fence_x_min) \
+  X(k_stop) X(memory_ms) X(release_ms) X(forget_frames) X(new_score) X(fence_x_min) \
   X(fence_x_max) X(fence_y_min) X(fence_y_max) X(fence_m) \
   A(keepout, 4 * PLANNER_KEEPOUTS)
 

@@ -10,6 +10,8 @@
 #define IMG_W 324.0f
 #define IMG_H 244.0f
 #define TICK_MS 10u
+/* A detection well above the guard's new_score: every box may place a disc. */
+#define WORKLOAD_SCORE 0.9f
 #define DEG_PER_RAD 57.29577951f
 #define PI_F 3.14159265f
 
@@ -103,7 +105,7 @@ int workload_run(const replay_platform_t *plat, workload_result_t *res) {
   for (int i = 0; i < WORKLOAD_OBSTACLES; i++) {
     camera_box(&cfg, &obstacles[i], x, y, yaw, box);
     if (planner_observe(&planner, obstacles[i].cls, box[0], box[1], box[2], box[3], IMG_W,
-                        IMG_H, now) != PLANNER_OK) {
+                        IMG_H, WORKLOAD_SCORE, now) != PLANNER_OK) {
       res->failures++;
     }
   }
@@ -121,7 +123,7 @@ int workload_run(const replay_platform_t *plat, workload_result_t *res) {
       camera_box(&cfg, ob, x, y, yaw, box);
       t0 = clock_now(plat);
       int rc = planner_observe(&planner, empty ? PLANNER_CLASS_NONE : ob->cls, box[0], box[1],
-                               box[2], box[3], IMG_W, IMG_H, now - 60u);
+                               box[2], box[3], IMG_W, IMG_H, WORKLOAD_SCORE, now - 60u);
       res->observe_ticks[res->observations++] = clock_now(plat) - t0;
       res->failures += rc != PLANNER_OK;
     }
