@@ -3,11 +3,12 @@
 For each scenario of a family, camera poses are drawn round its obstacles (0.45-3 m
 from one, facing it within +-40 deg, at the flight height, level, in the room and
 clear of every obstacle); each frame's boxes (the oracle's, optionally jittered, or
-the learned detector's matched to the truth by IoU >= 0.5) are given one at a time to
-a fresh guard planner (the C, through the bindings) at the true pose, and the disc
-(or discs) it remembers is compared with the obstacle's true footprint. No flight, so no
-estimate drift, latency or fusion: this is `place()` alone, the error every other
-stage starts from.
+the learned detector's matched to the truth by IoU >= 0.5) are given one at a time,
+with their scores, to a fresh guard planner (the C, through the bindings) at the
+true pose, and the disc (or discs) it remembers is compared with the obstacle's true
+footprint; a box that places nothing (under the guard's new_score, on the known
+furniture, or cut badly) is not counted. No flight, so no estimate drift, latency or
+fusion: this is `place()` alone, the error every other stage starts from.
 
 Prints, by range to the obstacle's centre, by the image borders that cut the box,
 in full view or partly hidden behind another obstacle, and by class (in full
@@ -32,15 +33,18 @@ from dataclasses import dataclass
 
 from machine import describe
 
-from ocu.firmware import Planner, PlannerConfig, PlannerMode
+from ocu.detector import box_iou
+from ocu.firmware import Planner, PlannerConfig, PlannerMode, SmConfig
 from ocu.sim import bench
 from ocu.sim.camera import Camera, CameraConfig, CameraPose
 from ocu.sim.oracle import OracleDetector, OracleErrors
 
-FLIGHT_HEIGHT_M = 0.3  # the simulator's flight height (ocu.sim.dataset)
 RANGE_BINS = ((0.0, 0.8), (0.8, 1.3), (1.3, 2.0), (2.0, 3.5))
 HIDDEN_BELOW = 0.95  # visible fraction under which a box counts as partly hidden
-V_EDGE_PX = 4.0  # a top or bottom this close to the border counts as cut (planner.c)
+# A side (top or bottom) edge this close to the border counts as cut, as
+# planner.c's GUARD_EDGE_PX (GUARD_EDGE_V_PX) has it; here only to label rows.
+EDGE_PX = 0.5
+EDGE_V_PX = 4.0
 
 
 @dataclass(frozen=True)
@@ -54,18 +58,10 @@ class Placement:
     hidden: bool  # partly hidden behind another obstacle (the truth box is of what shows)
 
 
-def iou(a: tuple[float, ...], b: tuple[float, ...]) -> float:
-    w = min(a[2], b[2]) - max(a[0], b[0])
-    h = min(a[3], b[3]) - max(a[1], b[1])
-    if w <= 0 or h <= 0:
-        return 0.0
-    inter = w * h
-    return inter / ((a[2] - a[0]) * (a[3] - a[1]) + (b[2] - b[0]) * (b[3] - b[1]) - inter)
-
-
 def measure(args: argparse.Namespace) -> list[Placement]:
     rng = random.Random(args.seed)
     config = PlannerConfig.default(PlannerMode.GUARD)
+    height = SmConfig.default().takeoff_height  # the flight height the drone climbs to
     oracle = OracleDetector(errors=OracleErrors(box_noise_px=args.oracle_noise), seed=args.seed)
     model = bench.make_detector("model") if args.detector == "model" else None
     cam_cfg = CameraConfig()
@@ -84,7 +80,7 @@ def measure(args: argparse.Namespace) -> list[Placement]:
             ):
                 continue
             yaw = math.degrees(math.atan2(o.y - y, o.x - x)) + rng.uniform(-40.0, 40.0)
-            render = camera.render(CameraPose(x, y, FLIGHT_HEIGHT_M, yaw))
+            render = camera.render(CameraPose(x, y, height, yaw))
             truth = {b.obstacle_id: b for b in render.boxes}
             if model is None:
                 dets = [
@@ -94,21 +90,18 @@ def measure(args: argparse.Namespace) -> list[Placement]:
                 dets = []
                 for d in model.detect(render.image):
                     box = (d.xm, d.ym, d.xM, d.yM)
-                    best = max(
-                        truth.values(),
-                        key=lambda b: iou(box, (b.xm, b.ym, b.xM, b.yM)),
-                        default=None,
-                    )
-                    if best is not None and iou(box, (best.xm, best.ym, best.xM, best.yM)) >= 0.5:
+                    scored = [(box_iou(box, (b.xm, b.ym, b.xM, b.yM)), b) for b in truth.values()]
+                    best_iou, best = max(scored, key=lambda t: t[0], default=(0.0, None))
+                    if best is not None and best_iou >= 0.5:
                         dets.append((d, best.obstacle_id))
             for d, oid in dets:
                 p = Planner(config)
                 p.set_waypoints([(x + 50.0, y)])
                 p.record_pose(0, x, y, yaw)
-                p.observe(d.class_id, (d.xm, d.ym, d.xM, d.yM), img_w=w, img_h=h, capture_ms=0)
+                p.observe(d.class_id, (d.xm, d.ym, d.xM, d.yM), img_w=w, img_h=h, score=d.score)
                 discs = p.discs()
                 if not discs:
-                    continue  # furniture ground, or cut badly: nothing placed
+                    continue  # weak, furniture ground or cut badly: nothing placed
                 # The discs' mean centre (a wide class may be remembered as
                 # more than one disc); a corner is covered by its nearest disc.
                 cx = statistics.fmean(d[0] for d in discs)
@@ -122,9 +115,9 @@ def measure(args: argparse.Namespace) -> list[Placement]:
                     for c in ob.footprint().corners()
                 )
                 cut = (
-                    ("L" if d.xm <= 0.5 else "")
-                    + ("R" if d.xM >= w - 0.5 else "")
-                    + ("V" if d.ym <= V_EDGE_PX or d.yM >= h - V_EDGE_PX else "")
+                    ("L" if d.xm <= EDGE_PX else "")
+                    + ("R" if d.xM >= w - EDGE_PX else "")
+                    + ("V" if d.ym <= EDGE_V_PX or d.yM >= h - EDGE_V_PX else "")
                 )
                 out.append(
                     Placement(

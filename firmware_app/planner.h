@@ -52,10 +52,9 @@
  *          detector's false alarms on furniture score low (in benchmark
  *          flights 45 % of its boxes at 0.5-0.6 were on nothing, 24 % at
  *          0.6-0.7, 3 % above), and each had taken a slot and blocked a way.
- *          A disc keeps the
- *          widest class it was seen as (a detector calls a wide obstacle seen
- *          up close, cut by the image edge, a narrower class), and a box that
- *          refines it is placed as that class. A disc whose centre falls
+ *          A disc keeps the widest class it was seen as (a detector calls a
+ *          wide obstacle seen up close, cut by the image edge, a narrower
+ *          class), and a box that refines it is placed as that class. A disc whose centre falls
  *          inside the radius of the one just refined or added is the same
  *          obstacle placed twice, and is dropped. A disc is
  *          forgotten memory_ms (15 s) after it was last seen (4 s forgot

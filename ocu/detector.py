@@ -61,6 +61,7 @@ __all__ = [
     "OnnxDetector",
     "batching_for",
     "best_detection",
+    "box_iou",
     "decode_boxes",
     "nms",
 ]
@@ -237,6 +238,15 @@ def decode_boxes(deltas: np.ndarray, anchors: np.ndarray) -> np.ndarray:
         (pred_ctr_x - half_w, pred_ctr_y - half_h, pred_ctr_x + half_w, pred_ctr_y + half_h),
         axis=1,
     ).astype(np.float32, copy=False)
+
+
+def box_iou(a: Sequence[float], b: Sequence[float]) -> float:
+    """IoU of two xyxy boxes (xm, ym, xM, yM); 0 when their union is empty."""
+    iw = max(0.0, min(a[2], b[2]) - max(a[0], b[0]))
+    ih = max(0.0, min(a[3], b[3]) - max(a[1], b[1]))
+    inter = iw * ih
+    union = (a[2] - a[0]) * (a[3] - a[1]) + (b[2] - b[0]) * (b[3] - b[1]) - inter
+    return inter / union if union > 0 else 0.0
 
 
 def nms(

@@ -369,14 +369,15 @@ def hold(sc: Scenario, x: float, y: float, yaw: float, ticks: int, tick_ms: int 
         sc.t = u32(sc.t + tick_ms)
 
 
-def look(sc: Scenario, obstacles: list[Obstacle], pose, noise_px=0.0, lag_ms=50) -> None:
-    """One control tick at a fixed pose with a frame of the obstacles; a
-    first look finds the drone there since the frame's capture."""
+def look(sc: Scenario, obstacles: list[Obstacle], pose, noise_px=0.0, lag_ms=50, score=0.9) -> None:
+    """One control tick at a fixed pose with a frame of the obstacles (its
+    box scored score); a first look finds the drone there since the frame's
+    capture."""
     if not sc.ref.history:
         sc.pose(u32(sc.t - lag_ms), *pose)
     sc.pose(sc.t, *pose)
     cls, box = sc.camera(obstacles, pose, noise_px)
-    sc.observe(u32(sc.t - lag_ms), cls, box)
+    sc.observe(u32(sc.t - lag_ms), cls, box, score=score)
     sc.tick(sc.t, *pose)
     sc.t = u32(sc.t + 100)
 
@@ -568,13 +569,7 @@ def weak_box(seed: int) -> Scenario:
     sc = Scenario("weak_box", [(4.0, 0.0)], seed=seed, must=("weak_box_places_nothing", "refined"))
     ob = Obstacle(2.6, 0.1)
     for k in range(12):
-        pose = (0.02 * k, 0.0, 0.0)
-        sc.pose(u32(sc.t - 50), *pose)
-        sc.pose(sc.t, *pose)
-        _, box = sc.camera([ob], pose, 0.5)
-        sc.observe(u32(sc.t - 50), 0, box, score=0.9 if k == 4 else 0.3)
-        sc.tick(sc.t, *pose)
-        sc.t = u32(sc.t + 100)
+        look(sc, [ob], (0.02 * k, 0.0, 0.0), 0.5, score=0.9 if k == 4 else 0.3)
     return sc
 
 

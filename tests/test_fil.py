@@ -516,10 +516,14 @@ async def test_cf2_dies_with_a_killed_parent(tmp_path):
         pytest.fail(f"cf2 (pid {pid}) outlived its killed parent")
 
 
-async def test_a_rejected_param_is_reverted_and_cfclient_is_told(tmp_path):
-    # cfclient (here cflib's own param API, beside the OCU) sets nanonav.k_vel
-    # out of range: the app keeps its value and puts it back through the param
-    # module, so the client sees the value that is really in force.
+@pytest.mark.parametrize(
+    ("name", "default", "bad"),
+    [("k_vel", 1.5, 100.0), ("new_score", 0.6, 2.0)],  # the guard's score gate is in [0, 1]
+)
+async def test_a_rejected_param_is_reverted_and_cfclient_is_told(tmp_path, name, default, bad):
+    # cfclient (here cflib's own param API, beside the OCU) sets a nanonav
+    # param out of range: the app keeps its value and puts it back through the
+    # param module, so the client sees the value that is really in force.
     from cflib.crazyflie import Crazyflie
 
     from ocu.sim.fil.bridge import enable_cflib_udp_resend
@@ -543,18 +547,18 @@ async def test_a_rejected_param_is_reverted_and_cfclient_is_told(tmp_path):
 
             def updated(_name: str, value: str) -> None:
                 seen.append(float(value))
-                if abs(float(value) - 1.5) < 1e-6 and any(v > 50 for v in seen):
+                if abs(float(value) - default) < 1e-6 and any(abs(v - bad) < 1e-6 for v in seen):
                     reverted.set()
 
-            cf.param.add_update_callback(group="nanonav", name="k_vel", cb=updated)
-            cf.param.set_value("nanonav.k_vel", "100")
-            reverted.wait(5.0)
+            cf.param.add_update_callback(group="nanonav", name=name, cb=updated)
+            cf.param.set_value(f"nanonav.{name}", str(bad))
+            reverted.wait(10.0)  # returns as soon as the revert is seen
             return seen
         finally:
             cf.close_link()
 
     async with fil_drone(tmp_path) as (runtime, _backend, _pilot):
         seen = await asyncio.to_thread(set_and_watch, runtime.radio_uri)
-    fil_log(f"nanonav.k_vel set to 100: the client saw {seen}")
-    assert seen and seen[-1] == pytest.approx(1.5)
-    assert any(v > 50 for v in seen)  # the write happened, then the revert
+    fil_log(f"nanonav.{name} set to {bad}: the client saw {seen}")
+    assert seen and seen[-1] == pytest.approx(default)
+    assert any(v == pytest.approx(bad) for v in seen)  # the write happened, then the revert

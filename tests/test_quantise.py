@@ -13,7 +13,7 @@ pytest.importorskip("onnx")
 
 import onnx
 
-from ocu.detector import OnnxDetector, best_detection
+from ocu.detector import OnnxDetector, best_detection, box_iou
 from ocu.protocol import ObstacleClass
 from ocu.sim.camera import Camera, CameraConfig, CameraPose
 from ocu.sim.dataset import generate, split_seed
@@ -28,13 +28,6 @@ def quantised(tmp_path_factory) -> Path:
     root = tmp_path_factory.mktemp("q")
     calib = generate(root / "val", 12, split_seed(0, "val"), "val", progress=False).parent
     return quantise_model(DEFAULT_MODEL, root / "int8.onnx", calib, frames=12)
-
-
-def _iou(a, b) -> float:
-    iw = max(0.0, min(a.xM, b.xM) - max(a.xm, b.xm))
-    ih = max(0.0, min(a.yM, b.yM) - max(a.ym, b.ym))
-    inter = iw * ih
-    return inter / ((a.xM - a.xm) * (a.yM - a.ym) + (b.xM - b.xm) * (b.yM - b.ym) - inter)
 
 
 def test_the_int8_model_keeps_the_metadata_and_the_heads_in_float(quantised) -> None:
@@ -65,7 +58,7 @@ def test_the_int8_model_finds_what_the_float_model_finds(quantised, cls) -> None
         a, b = best_detection(float_det.detect(image)), best_detection(int8_det.detect(image))
         assert a is not None and b is not None
         assert b.class_id == a.class_id
-        assert _iou(a, b) > 0.85
+        assert box_iou((a.xm, a.ym, a.xM, a.yM), (b.xm, b.ym, b.xM, b.yM)) > 0.85
         assert abs(a.score - b.score) < 0.15
 
 

@@ -11,7 +11,7 @@ pytest.importorskip("onnxruntime")
 
 from ocu.cli import DEFAULT_MODEL, DEFAULT_PLANNER, DEMO_SCENARIO
 from ocu.cpx import FrameFormat
-from ocu.detector import OnnxDetector, best_detection
+from ocu.detector import OnnxDetector, best_detection, box_iou
 from ocu.firmware import planner_mode
 from ocu.protocol import ObstacleClass
 from ocu.sim.camera import Camera, CameraConfig, CameraPose
@@ -24,13 +24,6 @@ pytestmark = pytest.mark.unit
 @pytest.fixture(scope="module")
 def detector() -> OnnxDetector:
     return OnnxDetector(DEFAULT_MODEL)
-
-
-def _iou(a: tuple[float, ...], b: tuple[float, ...]) -> float:
-    iw = max(0.0, min(a[2], b[2]) - max(a[0], b[0]))
-    ih = max(0.0, min(a[3], b[3]) - max(a[1], b[1]))
-    inter = iw * ih
-    return inter / ((a[2] - a[0]) * (a[3] - a[1]) + (b[2] - b[0]) * (b[3] - b[1]) - inter)
 
 
 def test_shipped_model_is_the_native_frame_four_class_detector(detector) -> None:
@@ -53,7 +46,8 @@ def test_it_finds_the_paper_obstacle_ahead(detector, cls, x) -> None:
     best = best_detection(detector.detect(frame.image))
     assert best is not None
     assert (
-        _iou((best.xm, best.ym, best.xM, best.yM), (truth.xm, truth.ym, truth.xM, truth.yM)) >= 0.6
+        box_iou((best.xm, best.ym, best.xM, best.yM), (truth.xm, truth.ym, truth.xM, truth.yM))
+        >= 0.6
     )
 
 

@@ -55,7 +55,7 @@ import cv2
 import numpy as np
 
 import ocu
-from ocu.detector import DEFAULT_NMS_IOU, nms
+from ocu.detector import DEFAULT_NMS_IOU, box_iou, nms
 
 __all__ = [
     "CocoScores",
@@ -218,15 +218,6 @@ def coco_map(
     return CocoScores(fix(s[0]), fix(s[1]), fix(s[2]), per_class, per_class_50, by_size)
 
 
-def _iou(a: Sequence[float], b: Sequence[float]) -> float:
-    """IoU of two xyxy boxes."""
-    iw = max(0.0, min(a[2], b[2]) - max(a[0], b[0]))
-    ih = max(0.0, min(a[3], b[3]) - max(a[1], b[1]))
-    inter = iw * ih
-    union = (a[2] - a[0]) * (a[3] - a[1]) + (b[2] - b[0]) * (b[3] - b[1]) - inter
-    return inter / union if union > 0 else 0.0
-
-
 def _truth_by_image(gt: dict[str, Any]) -> dict[int, list[dict]]:
     """The non-crowd annotations of each image id."""
     by_img: dict[int, list[dict]] = {}
@@ -272,7 +263,7 @@ def recall_at_threshold(
         if top is None:
             continue
         tb = _xyxy(top["bbox"])
-        matches = [a for a in anns if _iou(tb, _xyxy(a["bbox"])) >= iou]
+        matches = [a for a in anns if box_iou(tb, _xyxy(a["bbox"])) >= iou]
         if matches:
             hits += 1
             right += any(a["category_id"] == top["category_id"] for a in matches)
@@ -316,7 +307,7 @@ def top1_outcomes(
             out[img["id"]] = ("missed" if anns else "quiet", None)
             continue
         tb = _xyxy(top["bbox"])
-        ious = [(_iou(tb, _xyxy(a["bbox"])), a) for a in anns]
+        ious = [(box_iou(tb, _xyxy(a["bbox"])), a) for a in anns]
         best_iou = max((v for v, _ in ious), default=0.0)
         if best_iou < PHANTOM_IOU:
             outcome = "phantom"
