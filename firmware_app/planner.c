@@ -559,11 +559,15 @@ static void guard_observe_box(planner_t *p, int cls, float xm, float ym, float x
   float ox, oy, range;
   place(cfg, cls, xm, ym, xM, yM, img_w, cut, cam, &ox, &oy, &range);
   int match = associate(g, ox, oy, 0.3f + 0.15f * range);
+  /* The class of a disc is that of its most confident box in full view. A
+   * box touching a border is often of another class (a large seen up close
+   * and cut is called a cube; a cube up close, a large), and a weaker box
+   * than the disc's best is more often wrong than right: either is placed
+   * as the disc's class, and leaves it as it is. */
+  const bool full_view = !cut.left && !cut.right && !cut.vertical;
+  const bool sets_class = full_view && (match < 0 || score > g->discs[match].score);
   int keep = cls;
-  if (match >= 0 && cfg->class_width[g->discs[match].cls] > cfg->class_width[cls]) {
-    /* A detector calls a wide obstacle seen up close (cut by the image edge)
-     * a narrower class; the disc keeps the widest class it was seen as, and
-     * the box is placed as that class. */
+  if (match >= 0 && !sets_class && g->discs[match].cls != cls) {
     keep = g->discs[match].cls;
     place(cfg, keep, xm, ym, xM, yM, img_w, cut, cam, &ox, &oy, &range);
   }
@@ -590,7 +594,8 @@ static void guard_observe_box(planner_t *p, int cls, float xm, float ym, float x
   if (match < 0 && score < cfg->new_score) {
     return; /* a weak box: the detector's false alarms score low */
   }
-  if (match >= 0) {
+  const bool refined = match >= 0;
+  if (refined) {
     d = &g->discs[match];
     d->x += 0.5f * (ox - d->x);
     d->y += 0.5f * (oy - d->y);
@@ -618,17 +623,32 @@ static void guard_observe_box(planner_t *p, int cls, float xm, float ym, float x
     d->y = oy;
   }
   d->radius = disc_radius(cfg, keep);
+  if (sets_class) {
+    d->score = score;
+  } else if (!refined) {
+    d->score = 0.0f; /* placed by a box that fills the view: any full one sets it */
+  }
   d->seen_ms = capture_ms;
   d->active = 1;
   d->misses = 0;
   d->cls = (uint8_t)keep;
-  /* One obstacle placed twice (its range misjudged at first): a disc whose
-   * centre lies inside this one's radius is the same obstacle; it goes. */
+  /* One obstacle placed twice (its range misjudged): a disc whose centre
+   * lies inside this one's radius is the same obstacle, and the one of the
+   * two farther from the drone goes. Keeping the nearer errs on the safe
+   * side: a box misranged too far (cut, or of a wider class) had pushed the
+   * disc of the obstacle in front of the drone away behind it. */
+  const float d_near = (d->x - cam->x) * (d->x - cam->x) + (d->y - cam->y) * (d->y - cam->y);
   for (int i = 0; i < PLANNER_MEMORY_SLOTS; i++) {
     planner_disc_t *o = &g->discs[i];
     if (o != d && o->active &&
         sqrtf((o->x - d->x) * (o->x - d->x) + (o->y - d->y) * (o->y - d->y)) <
             maxf(d->radius, o->radius)) {
+      if ((o->x - cam->x) * (o->x - cam->x) + (o->y - cam->y) * (o->y - cam->y) < d_near) {
+        o->seen_ms = capture_ms; /* seen again, as the nearer */
+        o->misses = 0;
+        d->active = 0;
+        return;
+      }
       o->active = 0;
     }
   }

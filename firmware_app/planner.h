@@ -52,11 +52,18 @@
  *          detector's false alarms on furniture score low (in benchmark
  *          flights 45 % of its boxes at 0.5-0.6 were on nothing, 24 % at
  *          0.6-0.7, 3 % above), and each had taken a slot and blocked a way.
- *          A disc keeps the widest class it was seen as (a detector calls a
- *          wide obstacle seen up close, cut by the image edge, a narrower
- *          class), and a box that refines it is placed as that class. A disc whose centre falls
+ *          A disc is of the class of its most confident box in full view
+ *          (touching no border of the image); any other box that refines it
+ *          is placed as the disc's class. A detector calls a large seen up
+ *          close and cut by the image's edge a cube, and a cube up close a
+ *          large (placed as a large, a cube's box lands 0.2-0.5 m off), so
+ *          a cut box sets no class, and a weaker box than the disc's best
+ *          is more often wrong than right. A disc whose centre falls
  *          inside the radius of the one just refined or added is the same
- *          obstacle placed twice, and is dropped. A disc is
+ *          obstacle placed twice: the one of the two farther from the drone
+ *          is dropped (the nearer is the one to steer round; a misranged
+ *          box had pushed the disc in front of the drone behind it, and the
+ *          drone flew into the obstacle). A disc is
  *          forgotten memory_ms (15 s) after it was last seen (4 s forgot
  *          obstacles beside a drone that had turned away from them), or after
  *          forget_frames frames with no obstacle at all while it stood well
@@ -202,6 +209,7 @@ typedef struct {
 typedef struct {
   float x, y;       /* m, world */
   float radius;     /* m */
+  float score;      /* of the box in full view that set its class; 0: none */
   uint32_t seen_ms; /* the capture time of its last detection */
   uint8_t active;
   uint8_t misses;   /* empty frames while in view, since last seen */

@@ -546,11 +546,11 @@ def association(seed: int) -> Scenario:
     return sc
 
 
-def widest_class(seed: int) -> Scenario:
+def kept_class(seed: int) -> Scenario:
     """A large box close on the left, cut by the image edge, is then called a
-    cube (as a detector does): the disc keeps the large class, and the cube's
-    boxes are placed as the large box's."""
-    sc = Scenario("widest_class", [(3.0, 0.0)], seed=seed, must=("kept_widest_class",))
+    cube (as a detector does): a cut box does not set the class, so the disc
+    keeps the large class, and the cube's boxes are placed as the large box's."""
+    sc = Scenario("kept_class", [(3.0, 0.0)], seed=seed, must=("kept_class",))
     large = Obstacle(0.95, 0.8, 2)
     for k in range(6):
         pose = (0.0, 0.0, 0.0)
@@ -559,6 +559,47 @@ def widest_class(seed: int) -> Scenario:
         sc.observe(u32(sc.t - 50), 2 if k < 2 else 0, box)
         sc.tick(sc.t, *pose)
         sc.t = u32(sc.t + 100)
+    return sc
+
+
+def class_by_score(seed: int) -> Scenario:
+    """A cube in full view, called a cube (0.7), then a large (0.9: its box
+    is that of a large seen end-on), then a cube again (0.8): the disc takes
+    the class of its most confident box, the large, and keeps it."""
+    sc = Scenario(
+        "class_by_score", [(4.0, 1.5)], seed=seed, must=("class_set_by_better_box", "kept_class")
+    )
+    cube = Obstacle(2.2, -0.1, 0)
+    for label, score in ((0, 0.7), (0, 0.7), (2, 0.9), (0, 0.8), (0, 0.8)):
+        _observe_as(sc, cube, label, score)
+    hold(sc, 0.0, 0.0, 0.0, 2)
+    return sc
+
+
+def _observe_as(sc: Scenario, ob: Obstacle, label: int, score: float) -> None:
+    """One tick at the origin with a frame of ob, its box called label."""
+    pose = (0.0, 0.0, 0.0)
+    if not sc.ref.history:
+        sc.pose(u32(sc.t - 50), *pose)
+    sc.pose(sc.t, *pose)
+    _, box = sc.camera([ob], pose, 0.5)
+    sc.observe(u32(sc.t - 50), label, box, score=score)
+    sc.tick(sc.t, *pose)
+    sc.t = u32(sc.t + 100)
+
+
+def nearer_kept(seed: int) -> Scenario:
+    """A large close ahead, then a cube seen 0.54 m from its disc's centre, farther off:
+    beyond the association gate, inside the large's radius, so one obstacle
+    placed twice; the nearer disc, the large's, stays and the new one goes."""
+    sc = Scenario("nearer_kept", [(4.0, 0.0)], seed=seed, must=("nearer_duplicate_kept",))
+    large = Obstacle(1.3, 0.15, 2)
+    for _ in range(2):
+        look(sc, [large], (0.0, 0.0, 0.0))
+    d = sc.ref.active_discs()[0]
+    behind = Obstacle(d[0] + 0.54 * math.cos(1.2), d[1] + 0.54 * math.sin(1.2), 0)
+    look(sc, [behind], (0.0, 0.0, 0.0))
+    hold(sc, 0.0, 0.0, 0.0, 2)
     return sc
 
 
@@ -877,7 +918,9 @@ SCENARIOS = [
     (latency, 8),
     (yaw_wrap, 9),
     (association, 10),
-    (widest_class, 21),
+    (kept_class, 21),
+    (class_by_score, 41),
+    (nearer_kept, 42),
     (weak_box, 40),
     (second_obstacle, 11),
     (memory_expiry, 12),

@@ -105,6 +105,7 @@ class Disc:
     x: float = 0.0
     y: float = 0.0
     radius: float = 0.0
+    score: float = 0.0  # of the trusted box that set its class; 0: none
     seen_ms: int = 0
     active: bool = False
     misses: int = 0
@@ -429,16 +430,23 @@ class GuardPlanner:
         box = (xm, ym, xM, yM, img_w, img_h)
         ox, oy, rng = self._place(cls, *box, cam)
         match = self._associate(ox, oy, ASSOCIATION_M + ASSOCIATION_PER_M * rng)
+        # The class of a disc is that of its most confident box in full view;
+        # any other box is placed as the disc's class.
+        in_full_view = not (
+            xm <= EDGE_PX or xM >= img_w - EDGE_PX or ym <= EDGE_V_PX or yM >= img_h - EDGE_V_PX
+        )
+        sets_class = in_full_view
+        if in_full_view and match >= 0:
+            best = self.discs[match].score
+            # The same score again is no closer call in float32 than here.
+            sets_class = False if score == best else self.margins.gt(score, best, "class score")
         keep = cls
-        if match >= 0:
-            widest = self.discs[match].cls
-            self.margins.note_input(cfg.class_width[widest], cfg.class_width[cls], "class width")
-            if cfg.class_width[widest] > cfg.class_width[cls]:
-                # The disc keeps the widest class it was seen as; the box is
-                # placed as that class.
-                keep = widest
-                ox, oy, rng = self._place(keep, *box, cam)
-                self.covers.add("kept_widest_class")
+        if match >= 0 and not sets_class and self.discs[match].cls != cls:
+            keep = self.discs[match].cls
+            ox, oy, rng = self._place(keep, *box, cam)
+            self.covers.add("kept_class")
+        elif match >= 0 and sets_class and self.discs[match].cls != cls:
+            self.covers.add("class_set_by_better_box")
         radius = 0.5 * math.hypot(cfg.class_width[keep], cfg.class_depth[keep])
         if self._known_ground(ox, oy, KNOWN_INSET_M):
             self.covers.add("known_ground_dropped")
@@ -462,7 +470,8 @@ class GuardPlanner:
             # A weak box (the detector's false alarms score low) only refines.
             self.covers.add("weak_box_places_nothing")
             return
-        if match >= 0:
+        refined = match >= 0
+        if refined:
             d = self.discs[match]
             d.x += 0.5 * (ox - d.x)
             d.y += 0.5 * (oy - d.y)
@@ -480,16 +489,29 @@ class GuardPlanner:
                 self.covers.add("replaced_least_recent")
             d.x, d.y = ox, oy
         d.radius = radius
+        if sets_class:
+            d.score = score
+        elif not refined:
+            d.score = 0.0  # placed by a box filling the view: any trusted one sets it
         d.seen_ms = u32(capture_ms)
         d.active = True
         d.misses = 0
         d.cls = keep
         # A disc whose centre lies inside this one's radius (or it inside
-        # that one's) is the same obstacle placed twice: it goes.
+        # that one's) is the same obstacle placed twice: of the two, the one
+        # farther from the drone goes.
+        d_near = (d.x - cam.x) ** 2 + (d.y - cam.y) ** 2
         for o in self.discs:
             if o is not d and o.active:
                 apart = math.hypot(o.x - d.x, o.y - d.y)
                 if self.margins.lt(apart, max(d.radius, o.radius), "same obstacle twice"):
+                    o_near = (o.x - cam.x) ** 2 + (o.y - cam.y) ** 2
+                    if self.margins.lt(o_near, d_near, "nearer of the two"):
+                        o.seen_ms = u32(capture_ms)
+                        o.misses = 0
+                        d.active = False
+                        self.covers.add("nearer_duplicate_kept")
+                        return
                     o.active = False
                     self.covers.add("duplicate_dropped")
 
