@@ -260,6 +260,19 @@ def _planner_overrides(args: argparse.Namespace, paper_margin_px: float) -> dict
     return overrides
 
 
+def _checked_params(params: list[tuple[str, float]], planner: str) -> dict[str, int | float]:
+    """--param's settings for planner, checked (ValueError says why not)."""
+    from ocu.firmware import planner_mode, planner_params
+
+    names = [name for name, _ in params]
+    own = [n for n in names if n in ("mode", "k_vel", "margin_px")]
+    if own:
+        raise ValueError(f"--param {own[0]}: use its own option (--planner, --k-vel, --margin-px)")
+    if len(set(names)) < len(names):
+        raise ValueError(f"--param sets a parameter twice: {', '.join(names)}")
+    return planner_params(dict(params), planner_mode(planner))
+
+
 def _describe_planner(overrides: dict[str, float]) -> str:
     from ocu.firmware import PlannerMode
 
@@ -547,6 +560,7 @@ def _cmd_experiment(args: argparse.Namespace) -> int:
     try:
         detector = _detector(args.detector)
         planner = _planner_overrides(args, PlannerConfig.default().margin_px)
+        planner.update(_checked_params(args.param, args.planner))
         errors = OracleErrors(box_noise_px=args.oracle_noise, miss_rate=args.oracle_miss)
     except (OSError, ValueError, DetectorError) as exc:
         print(f"nanonav experiment: {exc}")
@@ -569,6 +583,7 @@ def _cmd_experiment(args: argparse.Namespace) -> int:
             on_run=lambda r: bar.update(1),
         )
     cells = ex.summarize(records)
+    settings = ", ".join(f"{key} {value:g}" for key, value in args.param)
     table = ex.format_table(
         cells,
         f"Paper experiment, {args.runs} runs per cell, {args.format.upper()} timing, "
@@ -578,6 +593,7 @@ def _cmd_experiment(args: argparse.Namespace) -> int:
             if "margin_px" in planner
             else "guard planner "
         )
+        + (f"with {settings} " if settings else "")
         + "(ours, with the paper's figures in brackets)",
     )
     print(table)
@@ -602,6 +618,28 @@ def _stall_range(text: str) -> tuple[float, float]:
     if lo > hi:
         raise argparse.ArgumentTypeError(f"{text!r}: the shortest stall is longer than the longest")
     return lo, hi
+
+
+def _planner_param(text: str) -> tuple[str, float]:
+    """NAME=VALUE of --param (the name is checked against the planner's fields later)."""
+    name, sep, value = text.partition("=")
+    if not sep or not name.strip():
+        raise argparse.ArgumentTypeError(f"{text!r} is not NAME=VALUE (e.g. clearance_m=0.2)")
+    return name.strip(), _finite(value)
+
+
+def _add_param_option(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument(
+        "--param",
+        action="append",
+        type=_planner_param,
+        default=[],
+        metavar="NAME=VALUE",
+        help="set a field of the onboard planner's configuration, as the drone's nanonav "
+        "PARAMs do, by its planner_config_t name (repeatable; e.g. clearance_m=0.2, "
+        "new_score=0.5, memory_ms=30000; firmware_app/planner.h says what each does); "
+        "refused when unknown, of the wrong kind, or out of the range the C accepts",
+    )
 
 
 def _probability(text: str) -> float:
@@ -643,6 +681,7 @@ def _bench_configs(args: argparse.Namespace) -> list[BenchConfig]:
             deck_stall_s=args.deck_stall,
             fence=not args.no_fence,
             keepouts=not args.no_keepouts,
+            params=tuple(args.param),
         )
         for planner in planners
     ]
@@ -987,6 +1026,7 @@ def build_parser() -> argparse.ArgumentParser:
     exp.add_argument("--oracle-noise", type=float, default=0.0, help="oracle box jitter, px")
     exp.add_argument("--oracle-miss", type=float, default=0.0, help="oracle miss rate, 0..1")
     exp.add_argument("--seed", type=int, default=0, help="first run's seed (0)")
+    _add_param_option(exp)
     exp.add_argument(
         "--out", type=Path, default=Path("runs/experiment-paper"), help="results folder"
     )
@@ -1074,6 +1114,7 @@ def build_parser() -> argparse.ArgumentParser:
         help=f"the paper planner's box inflation on each side, px ({paper_margin_px:g}, the "
         "paper's); the guard inflates in metres and takes none",
     )
+    _add_param_option(bn)
     bn.add_argument("--runs", type=positive_int, default=20, help="seeds per family (20)")
     bn.add_argument("--seed", type=int, default=0, help="first seed (0)")
     bn.add_argument(

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import dataclasses
 import enum
+import math
 from dataclasses import dataclass
 from typing import Any, TypeVar
 
@@ -178,6 +179,50 @@ class PlannerConfig:
         if lib.planner_config_check(cfg) != lib.PLANNER_OK:
             raise ValueError(f"invalid planner configuration: {self}")
         return cfg
+
+
+#: The PlannerConfig field a run may not set by name: the planner's choice sets
+#: it. Arrays (the class sizes, the keep-outs the furniture sets) are not
+#: settable either.
+UNSETTABLE_PARAMS = ("mode",)
+
+
+def planner_params(
+    params: dict[str, float], mode: PlannerMode = PlannerMode.PAPER
+) -> dict[str, int | float]:
+    """params as PlannerConfig overrides, ints where the C has integers (the
+    drone's PARAMs by their field names: clearance_m, new_score, memory_ms ...).
+    ValueError names the first that is unknown, not of its field's kind, or
+    refused by planner_config_check on top of the mode's defaults."""
+    base = PlannerConfig.default(mode)
+    fields = {
+        f.name
+        for f in dataclasses.fields(PlannerConfig)
+        if f.name not in UNSETTABLE_PARAMS and not isinstance(getattr(base, f.name), tuple)
+    }
+    out: dict[str, int | float] = {}
+    for name, value in params.items():
+        if name not in fields:
+            known = ", ".join(sorted(fields))
+            raise ValueError(f"unknown planner parameter {name!r} (known: {known})")
+        if not math.isfinite(value):
+            raise ValueError(f"planner parameter {name} must be a finite number, not {value}")
+        if isinstance(getattr(base, name), int):
+            if float(value) != int(value) or not 0 <= value < 2**32:
+                raise ValueError(
+                    f"planner parameter {name} takes a whole number >= 0, not {value:g}"
+                )
+            out[name] = int(value)
+        else:
+            out[name] = float(value)
+    try:
+        base.replace(**out).to_c()
+    except (ValueError, OverflowError):
+        shown = ", ".join(f"{k}={v:g}" for k, v in out.items())
+        raise ValueError(
+            f"the planner refuses {shown} (planner_config_check: firmware_app/planner.c)"
+        ) from None
+    return out
 
 
 @dataclass(frozen=True)

@@ -118,6 +118,11 @@ def test_cli_lists_families(capsys):
         (["--detector", "model", "--oracle-noise", "3"], "not with --detector model"),
         (["--detector", "model", "--oracle-miss", "0.2"], "not with --detector model"),
         (["--detector", "model", "--false-alarms", "0.1"], "not with --detector model"),
+        (["--param", "nope=1"], "unknown planner parameter 'nope'"),
+        (["--param", "keepout=1"], "unknown planner parameter 'keepout'"),
+        (["--planner", "guard", "--param", "clearance_m=-1"], "the planner refuses clearance_m=-1"),
+        (["--param", "memory_ms=1.5"], "memory_ms takes a whole number >= 0, not 1.5"),
+        (["--param", "margin_px=30"], "margin_px has its own setting"),
     ],
 )
 def test_cli_refuses_bad_choices_in_one_line(argv, message, capsys):
@@ -143,6 +148,44 @@ def test_cli_rejects_a_bad_deck_stall_range(value, message, capsys):
         main(["bench", "--deck-stall", value])
     assert exc.value.code == 2
     assert message in capsys.readouterr().err
+
+
+@pytest.mark.parametrize(
+    ("value", "message"),
+    [("clearance_m", "is not NAME=VALUE"), ("=1", "is not NAME=VALUE"), ("v_max=inf", "finite")],
+)
+def test_cli_rejects_a_param_that_is_not_name_equals_number(value, message, capsys):
+    with pytest.raises(SystemExit) as exc:
+        main(["bench", "--param", value])
+    assert exc.value.code == 2
+    assert message in capsys.readouterr().err
+
+
+def test_params_reach_the_flights_as_the_c_takes_them():
+    cfg = bench.BenchConfig(planner="guard", params=(("clearance_m", 0.3), ("memory_ms", 2e4)))
+    assert cfg.params == (("clearance_m", 0.3), ("memory_ms", 20000))
+    assert isinstance(dict(cfg.params)["memory_ms"], int)  # the C field is an integer
+    job = bench.family_jobs(["head-on"], 1)[0]
+    planner = dict(bench.run_config(job, cfg).planner)
+    assert planner == {"mode": PlannerMode.GUARD, "clearance_m": 0.3, "memory_ms": 20000}
+    assert cfg.header()["params"] == {"clearance_m": 0.3, "memory_ms": 20000}
+    assert "clearance_m 0.3, memory_ms 20000" in cfg.condition()
+    with pytest.raises(ValueError, match="set twice"):
+        bench.BenchConfig(params=(("v_max", 1.0), ("v_max", 2.0)))
+    with pytest.raises(ValueError, match="k_vel has its own setting"):
+        bench.BenchConfig(params=(("k_vel", 1.0),))
+
+
+def test_a_larger_clearance_set_by_param_keeps_the_guard_further_off():
+    """The parameter is the C planner's: a wider clearance, a wider berth."""
+    job = bench.family_jobs(["offset"], 1, 3)[0]
+    closest = {}
+    for clearance in (0.25, 0.5):
+        cfg = bench.BenchConfig(planner="guard", params=(("clearance_m", clearance),))
+        out = run_lockstep(bench.run_config(job, cfg))
+        assert out.success
+        closest[clearance] = out.min_clearance_m
+    assert closest[0.5] > closest[0.25] + 0.1
 
 
 @pytest.mark.parametrize("option", ["--oracle-miss", "--false-alarms"])

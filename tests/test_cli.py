@@ -44,6 +44,17 @@ def test_no_command_prints_help(capsys):
         (["demo", "--margin-px", "30"], "the paper planner's"),
         (["demo", "--planner", "guard", "--margin-px", "30"], "the paper planner's"),
         (["experiment", "paper", "--planner", "guard", "--margin-px", "30"], "paper planner's"),
+        (["experiment", "paper", "--param", "k_vel=1"], "use its own option"),
+        (["experiment", "paper", "--param", "mode=1"], "use its own option"),
+        (["experiment", "paper", "--param", "speed=1"], "unknown planner parameter 'speed'"),
+        (
+            ["experiment", "paper", "--param", "v_max=1", "--param", "v_max=2"],
+            "sets a parameter twice",
+        ),
+        (
+            ["experiment", "paper", "--planner", "guard", "--param", "new_score=1.5"],
+            "the planner refuses new_score=1.5",
+        ),
     ],
 )
 def test_bad_input_is_a_clear_error(argv, message, capsys):

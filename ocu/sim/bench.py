@@ -437,10 +437,27 @@ class BenchConfig:
     # fence and no keep-outs. keepouts False: the fence without the furniture.
     fence: bool = True
     keepouts: bool = True
+    # Other planner_config_t fields by name, as the drone's PARAMs set them
+    # (ocu.firmware.planner_params), e.g. (("clearance_m", 0.2),).
+    params: tuple[tuple[str, int | float], ...] = ()
 
     def __post_init__(self) -> None:
         if self.planner not in PLANNERS:
             raise ValueError(f"unknown planner {self.planner!r} (known: {', '.join(PLANNERS)})")
+        if self.params:
+            from ocu.firmware import planner_mode, planner_params
+
+            names = [name for name, _ in self.params]
+            if len(set(names)) < len(names):
+                raise ValueError(f"a planner parameter is set twice: {', '.join(names)}")
+            own = [n for n in names if n in ("mode", "k_vel", "margin_px")]
+            if own:
+                raise ValueError(
+                    f"planner parameter {own[0]} has its own setting (planner, k_vel, margin_px)"
+                )
+            checked = planner_params(dict(self.params), planner_mode(self.planner))
+            # ints where the C has integers (frozen: set once, here)
+            object.__setattr__(self, "params", tuple(checked.items()))
         if self.margin_px is not None and self.planner != "paper":
             raise ValueError(f"margin_px is the paper planner's; the {self.planner} takes none")
         if self.detector != "oracle" and self.oracle != PERFECT:
@@ -472,6 +489,7 @@ class BenchConfig:
             parts.append("no fence")
         elif not self.keepouts and self.planner != "paper":
             parts.append("no keep-outs")
+        parts.extend(f"{name} {value:g}" for name, value in self.params)
         return ", ".join(parts)
 
     def header(self) -> dict[str, Any]:
@@ -490,6 +508,7 @@ class BenchConfig:
             "max_time_s": self.max_time_s,
             "fence": self.fence and self.planner != "paper",
             "keepouts": self.fence and self.keepouts and self.planner != "paper",
+            "params": dict(self.params),
         }
 
 
@@ -542,13 +561,14 @@ def scenario_jobs(scenarios: Sequence[Scenario], runs: int, seed0: int = 0) -> l
 
 
 def planner_overrides(cfg: BenchConfig) -> tuple[tuple[str, float], ...]:
-    """RunConfig.planner for cfg: the C planner's mode, and the paper's margin."""
+    """RunConfig.planner for cfg: the C planner's mode, the paper's margin and
+    the other parameters set (ints where the C has integers)."""
     from ocu.firmware import planner_mode
 
     out: tuple[tuple[str, float], ...] = (("mode", int(planner_mode(cfg.planner))),)
     if cfg.planner == "paper" and cfg.margin_px is not None:
         out += (("margin_px", cfg.margin_px),)
-    return out
+    return out + cfg.params
 
 
 def stall_length(job: Job, cfg: BenchConfig) -> float:
