@@ -561,9 +561,9 @@ static void guard_observe_box(planner_t *p, int cls, float xm, float ym, float x
   int match = associate(g, ox, oy, 0.3f + 0.15f * range);
   /* The class of a disc is that of its most confident box in full view. A
    * box touching a border is often of another class (a large seen up close
-   * and cut is called a cube; a cube up close, a large), and a weaker box
-   * than the disc's best is more often wrong than right: either is placed
-   * as the disc's class, and leaves it as it is. */
+   * and cut is called a cube; a cube up close, a large): it, or a box less
+   * confident than the disc's best, is placed as the disc's class and
+   * leaves it as it is. */
   const bool full_view = !cut.left && !cut.right && !cut.vertical;
   const bool sets_class = full_view && (match < 0 || score > g->discs[match].score);
   int keep = cls;

@@ -57,8 +57,8 @@
  *          is placed as the disc's class. A detector calls a large seen up
  *          close and cut by the image's edge a cube, and a cube up close a
  *          large (placed as a large, a cube's box lands 0.2-0.5 m off), so
- *          a cut box sets no class, and a weaker box than the disc's best
- *          is more often wrong than right. A disc whose centre falls
+ *          a cut box sets no class; of two boxes in full view the more
+ *          confident one names it. A disc whose centre falls
  *          inside the radius of the one just refined or added is the same
  *          obstacle placed twice: the one of the two farther from the drone
  *          is dropped (the nearer is the one to steer round; a misranged
