@@ -62,6 +62,28 @@ def test_bad_input_is_a_clear_error(argv, message, capsys):
     assert message in capsys.readouterr().out
 
 
+def test_experiment_flies_with_the_params_set(monkeypatch, tmp_path, capsys):
+    """--param reaches the flights' planner configuration, checked and typed."""
+    from ocu.sim import experiment as ex
+
+    seen = {}
+
+    def fake_run(*, base, **kwargs):
+        seen.update(dict(base.planner))
+        return []
+
+    monkeypatch.setattr(ex, "run_experiment", fake_run)
+    monkeypatch.setattr(ex, "summarize", lambda records: [])
+    monkeypatch.setattr(ex, "format_table", lambda cells, title: title)
+    monkeypatch.setattr(ex, "save", lambda records, out: None)
+    argv = ["experiment", "paper", "--planner", "guard", "--detector", "oracle"]
+    argv += ["--param", "clearance_m=0.3", "--param", "memory_ms=20000", "--out", str(tmp_path)]
+    assert main(argv) == 0
+    assert seen["clearance_m"] == 0.3
+    assert seen["memory_ms"] == 20000 and isinstance(seen["memory_ms"], int)
+    assert "with clearance_m 0.3, memory_ms 20000" in capsys.readouterr().out
+
+
 @pytest.mark.parametrize("value", ["-1", "1e9", "nan", "wide"])
 @pytest.mark.parametrize("command", ["demo", "sim", "experiment"])
 def test_a_bad_margin_is_refused_before_anything_runs(command, value, capsys):
