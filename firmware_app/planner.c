@@ -512,6 +512,10 @@ static void place(const planner_config_t *cfg, int cls, float xm, float ym,
   *range_out = range;
 }
 
+static float dist_sq(float ax, float ay, float bx, float by) {
+  return (ax - bx) * (ax - bx) + (ay - by) * (ay - by);
+}
+
 /* The remembered disc nearest (ox, oy) within the association gate, or -1. */
 static int associate(const planner_guard_t *g, float ox, float oy, float gate) {
   int match = -1;
@@ -521,7 +525,7 @@ static int associate(const planner_guard_t *g, float ox, float oy, float gate) {
     if (!d->active) {
       continue;
     }
-    const float dist = sqrtf((d->x - ox) * (d->x - ox) + (d->y - oy) * (d->y - oy));
+    const float dist = sqrtf(dist_sq(d->x, d->y, ox, oy));
     if (dist < best) {
       best = dist;
       match = i;
@@ -637,13 +641,12 @@ static void guard_observe_box(planner_t *p, int cls, float xm, float ym, float x
    * two farther from the drone goes. Keeping the nearer errs on the safe
    * side: a box misranged too far (cut, or of a wider class) had pushed the
    * disc of the obstacle in front of the drone away behind it. */
-  const float d_near = (d->x - cam->x) * (d->x - cam->x) + (d->y - cam->y) * (d->y - cam->y);
+  const float d_near = dist_sq(d->x, d->y, cam->x, cam->y);
   for (int i = 0; i < PLANNER_MEMORY_SLOTS; i++) {
     planner_disc_t *o = &g->discs[i];
     if (o != d && o->active &&
-        sqrtf((o->x - d->x) * (o->x - d->x) + (o->y - d->y) * (o->y - d->y)) <
-            maxf(d->radius, o->radius)) {
-      if ((o->x - cam->x) * (o->x - cam->x) + (o->y - cam->y) * (o->y - cam->y) < d_near) {
+        sqrtf(dist_sq(o->x, o->y, d->x, d->y)) < maxf(d->radius, o->radius)) {
+      if (dist_sq(o->x, o->y, cam->x, cam->y) < d_near) {
         o->seen_ms = capture_ms; /* seen again, as the nearer */
         o->misses = 0;
         d->active = 0;
@@ -782,7 +785,7 @@ static int guard_tick(planner_t *p, uint32_t now_ms, float x, float y,
       continue; /* beyond the target */
     }
     float inflated = d->radius + cfg->clearance_m;
-    const float to_target = sqrtf((tx - d->x) * (tx - d->x) + (ty - d->y) * (ty - d->y));
+    const float to_target = sqrtf(dist_sq(tx, ty, d->x, d->y));
     if (to_target < inflated + GUARD_TARGET_GAP_M) {
       inflated = to_target - GUARD_TARGET_GAP_M;
       if (inflated < GUARD_MIN_RADIUS_M) {

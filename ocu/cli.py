@@ -260,19 +260,6 @@ def _planner_overrides(args: argparse.Namespace, paper_margin_px: float) -> dict
     return overrides
 
 
-def _checked_params(params: list[tuple[str, float]], planner: str) -> dict[str, int | float]:
-    """--param's settings for planner, checked (ValueError says why not)."""
-    from ocu.firmware import planner_mode, planner_params
-
-    names = [name for name, _ in params]
-    own = [n for n in names if n in ("mode", "k_vel", "margin_px")]
-    if own:
-        raise ValueError(f"--param {own[0]}: use its own option (--planner, --k-vel, --margin-px)")
-    if len(set(names)) < len(names):
-        raise ValueError(f"--param sets a parameter twice: {', '.join(names)}")
-    return planner_params(dict(params), planner_mode(planner))
-
-
 def _describe_planner(overrides: dict[str, float]) -> str:
     from ocu.firmware import PlannerMode
 
@@ -548,7 +535,7 @@ def _cmd_experiment(args: argparse.Namespace) -> int:
     from tqdm import tqdm
 
     from ocu.detector import DetectorError
-    from ocu.firmware import PlannerConfig
+    from ocu.firmware import PlannerConfig, planner_mode, planner_params
     from ocu.sim import experiment as ex
     from ocu.sim.lockstep import RunConfig
     from ocu.sim.oracle import OracleErrors
@@ -560,7 +547,7 @@ def _cmd_experiment(args: argparse.Namespace) -> int:
     try:
         detector = _detector(args.detector)
         planner = _planner_overrides(args, PlannerConfig.default().margin_px)
-        planner.update(_checked_params(args.param, args.planner))
+        planner.update(planner_params(args.param, planner_mode(args.planner), "--param"))
         errors = OracleErrors(box_noise_px=args.oracle_noise, miss_rate=args.oracle_miss)
     except (OSError, ValueError, DetectorError) as exc:
         print(f"nanonav experiment: {exc}")

@@ -10,6 +10,7 @@ from __future__ import annotations
 import dataclasses
 import enum
 import math
+from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import Any, TypeVar
 
@@ -181,27 +182,40 @@ class PlannerConfig:
         return cfg
 
 
-#: The PlannerConfig field a run may not set by name: the planner's choice sets
-#: it. Arrays (the class sizes, the keep-outs the furniture sets) are not
-#: settable either.
-UNSETTABLE_PARAMS = ("mode",)
+#: PlannerConfig fields a run sets by their own options, not by name: the
+#: planner's choice sets the mode; k_vel and the paper's margin have theirs.
+#: Arrays (the class sizes, the keep-outs the furniture sets) are not settable.
+OWN_SETTINGS = ("mode", "k_vel", "margin_px")
 
 
 def planner_params(
-    params: dict[str, float], mode: PlannerMode = PlannerMode.PAPER
+    params: Sequence[tuple[str, float]],
+    mode: PlannerMode = PlannerMode.PAPER,
+    source: str = "params",
 ) -> dict[str, int | float]:
-    """params as PlannerConfig overrides, ints where the C has integers (the
-    drone's PARAMs by their field names: clearance_m, new_score, memory_ms ...).
-    ValueError names the first that is unknown, not of its field's kind, or
-    refused by planner_config_check on top of the mode's defaults."""
+    """params (NAME, VALUE pairs) as PlannerConfig overrides, ints where the C
+    has integers (the drone's PARAMs by their field names: clearance_m,
+    new_score, memory_ms ...). ValueError names the first that has its own
+    setting, is set twice, is unknown, is not of its field's kind, or is
+    refused by planner_config_check on top of the mode's defaults; source
+    names where they came from (the CLI's --param)."""
+    names = [name for name, _ in params]
+    own = [n for n in names if n in OWN_SETTINGS]
+    if own:
+        raise ValueError(
+            f"planner parameter {own[0]} has its own setting: use its own option, not {source}"
+        )
+    twice = [n for n in dict.fromkeys(names) if names.count(n) > 1]
+    if twice:
+        raise ValueError(f"{source} sets a parameter twice ({twice[0]} set twice)")
     base = PlannerConfig.default(mode)
     fields = {
         f.name
         for f in dataclasses.fields(PlannerConfig)
-        if f.name not in UNSETTABLE_PARAMS and not isinstance(getattr(base, f.name), tuple)
+        if f.name not in OWN_SETTINGS and not isinstance(getattr(base, f.name), tuple)
     }
     out: dict[str, int | float] = {}
-    for name, value in params.items():
+    for name, value in params:
         if name not in fields:
             known = ", ".join(sorted(fields))
             raise ValueError(f"unknown planner parameter {name!r} (known: {known})")

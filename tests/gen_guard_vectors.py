@@ -369,15 +369,18 @@ def hold(sc: Scenario, x: float, y: float, yaw: float, ticks: int, tick_ms: int 
         sc.t = u32(sc.t + tick_ms)
 
 
-def look(sc: Scenario, obstacles: list[Obstacle], pose, noise_px=0.0, lag_ms=50, score=0.9) -> None:
+def look(
+    sc: Scenario, obstacles: list[Obstacle], pose, noise_px=0.0, lag_ms=50, score=0.9, label=None
+) -> None:
     """One control tick at a fixed pose with a frame of the obstacles (its
-    box scored score); a first look finds the drone there since the frame's
+    box scored score, and called label when given, as a detector may call
+    it another class); a first look finds the drone there since the frame's
     capture."""
     if not sc.ref.history:
         sc.pose(u32(sc.t - lag_ms), *pose)
     sc.pose(sc.t, *pose)
     cls, box = sc.camera(obstacles, pose, noise_px)
-    sc.observe(u32(sc.t - lag_ms), cls, box, score=score)
+    sc.observe(u32(sc.t - lag_ms), cls if label is None else label, box, score=score)
     sc.tick(sc.t, *pose)
     sc.t = u32(sc.t + 100)
 
@@ -571,21 +574,9 @@ def class_by_score(seed: int) -> Scenario:
     )
     cube = Obstacle(2.2, -0.1, 0)
     for label, score in ((0, 0.7), (0, 0.7), (2, 0.9), (0, 0.8), (0, 0.8)):
-        _observe_as(sc, cube, label, score)
+        look(sc, [cube], (0.0, 0.0, 0.0), 0.5, score=score, label=label)
     hold(sc, 0.0, 0.0, 0.0, 2)
     return sc
-
-
-def _observe_as(sc: Scenario, ob: Obstacle, label: int, score: float) -> None:
-    """One tick at the origin with a frame of ob, its box called label."""
-    pose = (0.0, 0.0, 0.0)
-    if not sc.ref.history:
-        sc.pose(u32(sc.t - 50), *pose)
-    sc.pose(sc.t, *pose)
-    _, box = sc.camera([ob], pose, 0.5)
-    sc.observe(u32(sc.t - 50), label, box, score=score)
-    sc.tick(sc.t, *pose)
-    sc.t = u32(sc.t + 100)
 
 
 def nearer_kept(seed: int) -> Scenario:

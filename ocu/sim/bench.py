@@ -447,15 +447,7 @@ class BenchConfig:
         if self.params:
             from ocu.firmware import planner_mode, planner_params
 
-            names = [name for name, _ in self.params]
-            if len(set(names)) < len(names):
-                raise ValueError(f"a planner parameter is set twice: {', '.join(names)}")
-            own = [n for n in names if n in ("mode", "k_vel", "margin_px")]
-            if own:
-                raise ValueError(
-                    f"planner parameter {own[0]} has its own setting (planner, k_vel, margin_px)"
-                )
-            checked = planner_params(dict(self.params), planner_mode(self.planner))
+            checked = planner_params(self.params, planner_mode(self.planner))
             # ints where the C has integers (frozen: set once, here)
             object.__setattr__(self, "params", tuple(checked.items()))
         if self.margin_px is not None and self.planner != "paper":
