@@ -95,7 +95,7 @@ def test_a_second_build_is_a_cache_hit(cf2: fil_support.Cf2Build) -> None:
 
 
 def test_the_cache_key_covers_the_inputs() -> None:
-    snapshot = build.find_snapshot()
+    snapshot = require_snapshot(build.SITL.tarball)  # without one the key cannot tell
     assert build.cf2_key(None, snapshot) == build.cf2_key(None, snapshot)
     assert build.cf2_key(3, snapshot) != build.cf2_key(None, snapshot)
     assert build.cf2_key(None, snapshot) != build.cf2_key(None, None)

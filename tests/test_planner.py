@@ -26,9 +26,13 @@ def _close(got: float, want: float) -> bool:
 def test_vectors_copy_is_the_spec_s():
     """The repository's copy of the worked vectors is the spec's file, byte for byte."""
     from tests.conftest import SPEC_VECTORS, VECTORS
+    from tests.fil_support import require
 
-    if not SPEC_VECTORS.exists():
-        pytest.skip(f"no spec folder at {SPEC_VECTORS.parent.parent} to compare the copy with")
+    # Skipped without the spec beside the repository; with CI=true (CI has it) a failure.
+    require(
+        SPEC_VECTORS.exists(),
+        f"needs the spec's vectors at {SPEC_VECTORS} (NANONAV_SHARED or ../shared)",
+    )
     assert VECTORS.read_bytes() == SPEC_VECTORS.read_bytes()
 
 
