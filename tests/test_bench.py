@@ -46,6 +46,15 @@ def test_each_family_generates_valid_deterministic_scenarios(name):
     assert len(set(scenarios)) == 10  # different seeds, different scenarios
 
 
+def test_field_seeds_that_need_hundreds_of_candidates_still_generate():
+    # Seeds 34 and 66 draw no valid field in their first 200 candidates (the
+    # field accepts about one in 50): a bench over 40 seeds must not stop there.
+    for seed in (34, 66):
+        sc = bench.field(seed)
+        assert bench.layout_problems(sc) == []
+        assert bench.field(seed) == sc
+
+
 def test_validation_rejects_a_wall_of_obstacles_across_the_room():
     sc = paper_scenario(ObstacleClass.LARGE)
     # Four large obstacles and a cube across the 5 m room at x = 2, gaps of 0.08-0.1 m

@@ -80,8 +80,10 @@ WAYPOINT_CLEARANCE_M = 0.3
 #: m, the occupancy grid's cell and how far its free cells stay from anything solid.
 GRID_CELL_M = 0.05
 GRID_INFLATION_M = DRONE_RADIUS + 0.1
-#: Candidates tried before a family gives up on a seed (none needs more than a few).
-MAX_ATTEMPTS = 200
+#: Candidates tried before a family gives up on a seed. Most families need a few;
+#: the field takes one candidate in about 50 (over seeds 0-99: mean 50, most 251),
+#: and at 200 seeds 34 and 66 failed. 2000 fails one seed in 10^17.
+MAX_ATTEMPTS = 2000
 
 #: The onboard C planner's modes (ocu.firmware.PlannerMode): the paper's
 #: reactive planner, which inflates boxes in pixels (margin_px), and the guard,
