@@ -606,14 +606,9 @@ static void guard_observe_box(planner_t *p, int cls, float xm, float ym, float x
   }
   if (match < 0 && score < cfg->new_score) {
     /* A weak box: the detector's false alarms score low, and flicker. One
-     * in full view that boxes the same place GUARD_CAND_BOXES times in a
-     * row, each within GUARD_CAND_MS of the last, is an obstacle the
-     * detector is unsure of (a real one, in a corridor's light, scored
-     * 0.51-0.59 for a second). A cut one is not counted: the furniture at
-     * the image's side is boxed in the same place frame after frame too. */
-    if (!full_view) {
-      return;
-    }
+     * that boxes the same place GUARD_CAND_BOXES times in a row, each within
+     * GUARD_CAND_MS of the last, is an obstacle the detector is unsure of
+     * (a real one, in a corridor's light, scored 0.51-0.59 for a second). */
     if (g->cand_n > 0 && ms_since(capture_ms, g->cand_ms) <= GUARD_CAND_MS &&
         dist_sq(ox, oy, g->cand_x, g->cand_y) < gate * gate) {
       ox = 0.5f * (ox + g->cand_x);

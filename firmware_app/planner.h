@@ -52,16 +52,13 @@
  *          detector's false alarms on furniture score low (in benchmark
  *          flights 45 % of its boxes at 0.5-0.6 were on nothing, 24 % at
  *          0.6-0.7, 3 % above), and each had taken a slot and blocked a way.
- *          Two weak boxes in full view in a row that place one obstacle
- *          within the association gate of each other, the second within
- *          400 ms of the first, place a disc at their mean: false alarms
- *          flicker from place to place, while a real obstacle the detector
- *          is unsure of (one in a corridor's light scored 0.51-0.59 for a
- *          second) is boxed again where it stands, and had been placed only
- *          0.5 m from the drone. A weak box cut by the image's edge counts
- *          for nothing: the furniture at the side of the view is boxed in
- *          one place frame after frame too (two such boxes placed a phantom
- *          that pushed the drone into the paper's large obstacle).
+ *          Two weak boxes in a row that place one obstacle within the
+ *          association gate of each other, the second within 400 ms of the
+ *          first, place a disc at their mean: false alarms flicker from
+ *          place to place, while a real obstacle the detector is unsure of
+ *          (one in a corridor's light scored 0.51-0.59 for a second) is
+ *          boxed again where it stands, and had been placed only 0.5 m from
+ *          the drone.
  *          A disc is of the class of its most confident box in full view
  *          (touching no border of the image); any other box that refines it
  *          is placed as the disc's class. A detector calls a large seen up

@@ -611,27 +611,15 @@ def weak_box(seed: int) -> Scenario:
 
 
 def weak_boxes(seed: int) -> Scenario:
-    """Weak boxes cut by the image's edge place nothing, however often (the
-    furniture at the image's side is boxed in one place frame after frame);
-    weak boxes of two places in turn place nothing (a detector's flicker);
-    two weak boxes in full view of one place in a row, 100 ms apart, place
-    the disc (an obstacle the detector is unsure of), which the drone then
-    steers round."""
+    """Weak boxes of two places in turn place nothing (a detector's flicker);
+    two weak boxes of one place in a row, 100 ms apart, place the disc (an
+    obstacle the detector is unsure of), which the drone then steers round."""
     sc = Scenario(
         "weak_boxes",
         [(4.0, 0.0)],
         seed=seed,
-        must=(
-            "weak_cut_box_not_counted",
-            "weak_box_places_nothing",
-            "weak_boxes_place_a_disc",
-            "blocked",
-        ),
+        must=("weak_box_places_nothing", "weak_boxes_place_a_disc", "blocked"),
     )
-    beside = Obstacle(1.0, 0.85)
-    for _ in range(3):
-        look(sc, [beside], (0.0, 0.0, 0.0), 0.5, score=0.4)
-    assert not sc.ref.active_discs(), "weak boxes cut by the image's edge place nothing"
     ob = Obstacle(2.4, 0.1)
     elsewhere = Obstacle(2.8, -1.4)
     for k in range(4):

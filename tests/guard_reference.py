@@ -476,12 +476,8 @@ class GuardPlanner:
         self.margins.note_input(score, cfg.new_score, "new score")
         if match < 0 and score < cfg.new_score:
             # A weak box (the detector's false alarms score low, and flicker)
-            # places a disc only once CANDIDATE_BOXES in a row in full view
-            # have boxed the same place, each within CANDIDATE_MS of the
-            # last; a cut one counts for nothing.
-            if not in_full_view:
-                self.covers.add("weak_cut_box_not_counted")
-                return
+            # places a disc only once CANDIDATE_BOXES in a row have boxed the
+            # same place, each within CANDIDATE_MS of the last.
             gate = ASSOCIATION_M + ASSOCIATION_PER_M * rng
             age = ms_since(capture_ms, self.cand_ms)
             self.margins.note_input(age, CANDIDATE_MS, "candidate age")

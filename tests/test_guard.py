@@ -51,7 +51,6 @@ BEHAVIOURS = {
     "nearer_duplicate_kept",
     "weak_box_places_nothing",
     "weak_boxes_place_a_disc",
-    "weak_cut_box_not_counted",
     "duplicate_dropped",
     "replaced_least_recent",
     "expired",
