@@ -171,7 +171,6 @@ void planner_reset_filters(planner_t *p) {
   g->side = 0;
   g->have_free = 0;
   g->free_since_ms = 0;
-  g->cand_n = 0;
 }
 
 /* Both filters take one new raw sample per processed frame. */
@@ -361,8 +360,6 @@ static float wrap_deg(float a) {
 /* ... and this short of a disc's own radius (never past its inflated one):
  * the drone's radius, 0.065 m, and a margin. */
 #define GUARD_DISC_STOP_M 0.1f
-#define GUARD_CAND_BOXES 2
-#define GUARD_CAND_MS 400u
 
 static uint32_t ms_since(uint32_t now_ms, uint32_t then_ms) {
   /* Wrap-safe; a time stamp from the future counts as now. */
@@ -519,11 +516,6 @@ static float dist_sq(float ax, float ay, float bx, float by) {
   return (ax - bx) * (ax - bx) + (ay - by) * (ay - by);
 }
 
-/* How far from a disc a box placed at range (m) still refines it, m. */
-static float association_gate(float range) {
-  return 0.3f + 0.15f * range;
-}
-
 /* The remembered disc nearest (ox, oy) within the association gate, or -1. */
 static int associate(const planner_guard_t *g, float ox, float oy, float gate) {
   int match = -1;
@@ -570,8 +562,7 @@ static void guard_observe_box(planner_t *p, int cls, float xm, float ym, float x
   const box_cuts_t cut = box_cuts(xm, ym, xM, yM, img_w, img_h);
   float ox, oy, range;
   place(cfg, cls, xm, ym, xM, yM, img_w, cut, cam, &ox, &oy, &range);
-  const float gate = association_gate(range);
-  int match = associate(g, ox, oy, gate);
+  int match = associate(g, ox, oy, 0.3f + 0.15f * range);
   /* The class of a disc is that of its most confident box in full view. A
    * box touching a border is often of another class (a large seen up close
    * and cut is called a cube; a cube up close, a large): it, or a box less
@@ -605,25 +596,7 @@ static void guard_observe_box(planner_t *p, int cls, float xm, float ym, float x
     return; /* from beside: nothing new */
   }
   if (match < 0 && score < cfg->new_score) {
-    /* A weak box: the detector's false alarms score low, and flicker. One
-     * that boxes the same place GUARD_CAND_BOXES times in a row, each within
-     * GUARD_CAND_MS of the last, is an obstacle the detector is unsure of
-     * (a real one, in a corridor's light, scored 0.51-0.59 for a second). */
-    if (g->cand_n > 0 && ms_since(capture_ms, g->cand_ms) <= GUARD_CAND_MS &&
-        dist_sq(ox, oy, g->cand_x, g->cand_y) < gate * gate) {
-      ox = 0.5f * (ox + g->cand_x);
-      oy = 0.5f * (oy + g->cand_y);
-      g->cand_n++;
-    } else {
-      g->cand_n = 1;
-    }
-    g->cand_x = ox;
-    g->cand_y = oy;
-    g->cand_ms = capture_ms;
-    if (g->cand_n < GUARD_CAND_BOXES) {
-      return;
-    }
-    g->cand_n = 0;
+    return; /* a weak box: the detector's false alarms score low */
   }
   const bool refined = match >= 0;
   if (refined) {

@@ -46,19 +46,12 @@
  *  [guard] a memory of PLANNER_MEMORY_SLOTS discs: a detection within
  *          0.3 m + 0.15 x range of a disc's centre refines it (half-way), else
  *          takes a free slot or the one seen least recently. Only a box
- *          scoring new_score (0.6) or more places a new disc alone; one below
- *          it (but above the detector's threshold, which the OCU applies) only
+ *          scoring new_score (0.6) or more places a new disc; one below it
+ *          (but above the detector's threshold, which the OCU applies) only
  *          refines a disc it matches and keeps it alive: the learned
  *          detector's false alarms on furniture score low (in benchmark
  *          flights 45 % of its boxes at 0.5-0.6 were on nothing, 24 % at
  *          0.6-0.7, 3 % above), and each had taken a slot and blocked a way.
- *          Two weak boxes in a row that place one obstacle within the
- *          association gate of each other, the second within 400 ms of the
- *          first, place a disc at their mean: false alarms flicker from
- *          place to place, while a real obstacle the detector is unsure of
- *          (one in a corridor's light scored 0.51-0.59 for a second) is
- *          boxed again where it stands, and had been placed only 0.5 m from
- *          the drone.
  *          A disc is of the class of its most confident box in full view
  *          (touching no border of the image); any other box that refines it
  *          is placed as the disc's class. A detector calls a large seen up
@@ -143,7 +136,7 @@
 
 #include <stdint.h>
 
-/* Waypoints a plan may hold. 16 take 128 bytes of planner_t and are
+/* Waypoints a plan may hold. 16 keeps planner_t at 200 bytes of RAM and is
  * far more than a 7-minute flight visits. */
 #define PLANNER_MAX_WAYPOINTS 16
 
@@ -236,9 +229,6 @@ typedef struct {
   int8_t side;          /* committed side: +1 left, -1 right, 0 none */
   uint8_t have_free;    /* free_since_ms is valid */
   uint32_t free_since_ms; /* since when the target's bearing is free */
-  float cand_x, cand_y; /* a weak box's place, not yet a disc (m, world) */
-  uint32_t cand_ms;     /* the capture time of its last box */
-  uint8_t cand_n;       /* boxes it has had; 0: no candidate */
 } planner_guard_t;
 
 typedef struct {

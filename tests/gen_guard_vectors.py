@@ -595,40 +595,13 @@ def nearer_kept(seed: int) -> Scenario:
 
 
 def weak_box(seed: int) -> Scenario:
-    """A box scoring under new_score (0.6) places nothing, nor does another
-    one more than 400 ms later (empty frames between): the drone flies on
+    """Boxes scoring under new_score (0.6) place nothing: the drone flies on
     straight. A strong one places the disc; weak ones then refine it and keep
     it alive, so it is still avoided."""
     sc = Scenario("weak_box", [(4.0, 0.0)], seed=seed, must=("weak_box_places_nothing", "refined"))
     ob = Obstacle(2.6, 0.1)
-    for k in range(14):
-        pose = (0.02 * k, 0.0, 0.0)
-        if k in (1, 2, 3, 4, 6, 7, 8):
-            look(sc, [], pose)
-        else:
-            look(sc, [ob], pose, 0.5, score=0.9 if k == 9 else 0.3)
-    return sc
-
-
-def weak_boxes(seed: int) -> Scenario:
-    """Weak boxes of two places in turn place nothing (a detector's flicker);
-    two weak boxes of one place in a row, 100 ms apart, place the disc (an
-    obstacle the detector is unsure of), which the drone then steers round."""
-    sc = Scenario(
-        "weak_boxes",
-        [(4.0, 0.0)],
-        seed=seed,
-        must=("weak_box_places_nothing", "weak_boxes_place_a_disc", "blocked"),
-    )
-    ob = Obstacle(2.4, 0.1)
-    elsewhere = Obstacle(2.8, -1.4)
-    for k in range(4):
-        look(sc, [ob if k % 2 == 0 else elsewhere], (0.0, 0.0, 0.0), 0.5, score=0.4)
-    assert not sc.ref.active_discs(), "weak boxes of two places in turn place nothing"
-    for _ in range(2):
-        look(sc, [ob], (0.0, 0.0, 0.0), 0.5, score=0.4)
-    assert sc.ref.active_discs(), "two weak boxes of one place in a row place a disc"
-    hold(sc, 0.0, 0.0, 0.0, 3)
+    for k in range(12):
+        look(sc, [ob], (0.02 * k, 0.0, 0.0), 0.5, score=0.9 if k == 4 else 0.3)
     return sc
 
 
@@ -940,7 +913,6 @@ SCENARIOS = [
     (class_by_score, 41),
     (nearer_kept, 42),
     (weak_box, 40),
-    (weak_boxes, 43),
     (second_obstacle, 11),
     (memory_expiry, 12),
     (forget_in_view, 13),

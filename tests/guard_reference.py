@@ -54,8 +54,6 @@ DISC_STOP_M = 0.1  # ... and of a disc's own radius
 KNOWN_INSET_M = 0.1  # a box placed this deep in a keep-out is the furniture
 ASSOCIATION_M = 0.3  # the association gate: 0.3 m + 0.15 x range
 ASSOCIATION_PER_M = 0.15
-CANDIDATE_BOXES = 2  # weak boxes of one place in a row that place a disc
-CANDIDATE_MS = 400  # ... each within this of the last
 MIN_BOX_PX = 1.0
 MIN_IMAGE_PX = 1.0  # an image under a pixel is refused
 RANGE_MIN_M = 0.05
@@ -245,12 +243,6 @@ class GuardPlanner:
     side: int = 0
     have_free: bool = False
     free_since_ms: int = 0
-    # A weak box's place, not yet a disc: x, y, the capture time of its last
-    # box, and how many boxes it has had (0: none).
-    cand_x: float = 0.0
-    cand_y: float = 0.0
-    cand_ms: int = 0
-    cand_n: int = 0
     margins: Margins = field(default_factory=Margins)
     covers: set[str] = field(default_factory=set)
 
@@ -475,25 +467,9 @@ class GuardPlanner:
             return
         self.margins.note_input(score, cfg.new_score, "new score")
         if match < 0 and score < cfg.new_score:
-            # A weak box (the detector's false alarms score low, and flicker)
-            # places a disc only once CANDIDATE_BOXES in a row have boxed the
-            # same place, each within CANDIDATE_MS of the last.
-            gate = ASSOCIATION_M + ASSOCIATION_PER_M * rng
-            age = ms_since(capture_ms, self.cand_ms)
-            self.margins.note_input(age, CANDIDATE_MS, "candidate age")
-            apart = math.hypot(ox - self.cand_x, oy - self.cand_y)
-            same_place = self.cand_n > 0 and age <= CANDIDATE_MS
-            if same_place and self.margins.lt(apart, gate, "candidate"):
-                ox, oy = 0.5 * (ox + self.cand_x), 0.5 * (oy + self.cand_y)
-                self.cand_n += 1
-            else:
-                self.cand_n = 1
-            self.cand_x, self.cand_y, self.cand_ms = ox, oy, u32(capture_ms)
-            if self.cand_n < CANDIDATE_BOXES:
-                self.covers.add("weak_box_places_nothing")
-                return
-            self.cand_n = 0
-            self.covers.add("weak_boxes_place_a_disc")
+            # A weak box (the detector's false alarms score low) only refines.
+            self.covers.add("weak_box_places_nothing")
+            return
         refined = match >= 0
         if refined:
             d = self.discs[match]

@@ -50,7 +50,6 @@ BEHAVIOURS = {
     "class_set_by_better_box",
     "nearer_duplicate_kept",
     "weak_box_places_nothing",
-    "weak_boxes_place_a_disc",
     "duplicate_dropped",
     "replaced_least_recent",
     "expired",

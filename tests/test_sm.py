@@ -790,23 +790,3 @@ def test_the_detections_score_reaches_the_guard():
     assert d.send(again.serialize()) == 0
     assert _discs(d) == 1
     assert d.sm._sm.planner.guard.discs[0].seen_ms > seen  # kept alive by the weak box
-
-
-def test_two_weak_boxes_of_one_place_in_a_row_place_the_obstacle():
-    """A weak box alone places nothing, nor does another 0.5 s later (a
-    detector's flicker); two within 400 ms that box one place do (an
-    obstacle the detector is unsure of), through the state machine."""
-    d = Drone(StateMachine(planner=PlannerConfig.default(PlannerMode.GUARD)))
-    gate = d.sm._sm.planner.cfg.new_score
-    assert d.command(CommandKind.TAKEOFF) == 0
-    d.until(lambda d: d.sm.state == State.HOVERING)
-    d.tick(5)
-    box = (140.0, 100.0, 184.0, 144.0)  # a cube about 2 m ahead
-    weak = Detection(1, 0, ObstacleClass.CUBE, gate - 0.1, *box, 324, 244, age_ms=0)
-    assert d.send(weak.serialize()) == 0
-    d.tick(50)  # 0.5 s at the app's 100 Hz
-    assert d.send(dataclasses.replace(weak, frame_seq=2).serialize()) == 0
-    assert _discs(d) == 0
-    d.tick(10)
-    assert d.send(dataclasses.replace(weak, frame_seq=3).serialize()) == 0
-    assert _discs(d) == 1
