@@ -355,6 +355,9 @@ static float wrap_deg(float a) {
  * 0.15 m or more, and the keep-out covers most of it even then. */
 #define GUARD_KNOWN_INSET_M 0.1f
 #define GUARD_INV_PI 0.31830989f
+/* A box at least this share of its class's width across, at its nearest
+ * edge's depth, is taken for the obstacle seen face-on. */
+#define GUARD_FACE_ON 0.9f
 /* Speed is capped to stop this short of the fence along the heading, m. */
 #define GUARD_FENCE_STOP_M 0.1f
 /* ... and this short of a disc's own radius (never past its inflated one):
@@ -505,7 +508,26 @@ static void place(const planner_config_t *cfg, int cls, float xm, float ym,
   /* The box ranges the obstacle's nearest edge; the centre lies beyond by
    * half the depth (face-on) to half the diagonal (corner-on): by (width +
    * depth) / pi on average over the rotations, which no box shows. */
-  const float centre = range + (width + cfg->class_depth[cls]) * GUARD_INV_PI;
+  float behind = (width + cfg->class_depth[cls]) * GUARD_INV_PI;
+  if (!cut.left && !cut.right && width > cfg->class_depth[cls]) {
+    /* An obstacle wider than deep seen face-on has its front corners where
+     * the box's edges are, at the nearest edge's depth, and that far behind
+     * they stick out of the disc (a large's by 0.13 m): no farther than
+     * keeps both in it. Face-on, the edges' spread at that depth is the
+     * class's width; seen askew, its far corners make the box narrower
+     * (furniture called a large, too), and the average stands. A box too
+     * wide for both corners to fit is two obstacles side by side, placed
+     * as before. (Square footprints stick out 0.05 m at most, and their
+     * discs moved nearer closed passages.) */
+    const float h = 0.5f * range * cosf(seen) * (xM - xm) / f; /* half the edges' spread */
+    const float r = disc_radius(cfg, cls);
+    const float across = h * cosf(seen);
+    const float q = r * r - across * across;
+    if (q > 0.0f && h >= GUARD_FACE_ON * 0.5f * width) {
+      behind = clampf(sqrtf(q) - h * fabsf(sinf(seen)), 0.0f, behind);
+    }
+  }
+  const float centre = range + behind;
   const float heading = (cam->yaw_deg + bearing) / RAD_TO_DEG;
   *ox = cam->x + centre * cosf(heading);
   *oy = cam->y + centre * sinf(heading);

@@ -39,7 +39,13 @@
  *          along the box's bearing (the box ranges the nearest edge; the
  *          centre lies half the depth beyond it face-on, half the diagonal
  *          corner-on, (width + depth) / pi on average over the rotations),
- *          radius half the footprint's diagonal, placed from the
+ *          radius half the footprint's diagonal. For a class wider than
+ *          deep (the large) and a box touching neither side, the centre
+ *          lies no farther beyond than keeps the box's two edges, at the
+ *          nearest edge's depth, inside the radius: face-on, its front
+ *          corners are there, and (width + depth) / pi behind they stuck
+ *          out of the disc by 0.13 m; a box too wide for that is two
+ *          obstacles side by side, placed as above. Placed from the
  *          pose at the frame's capture time (capture_ms, the drone's clock:
  *          the caller subtracts the frame's age), interpolated in a short
  *          pose history (planner_record_pose) - latency compensation.

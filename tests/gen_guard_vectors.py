@@ -463,18 +463,38 @@ def placed_twice(seed: int) -> Scenario:
     return sc
 
 
+def wide_boxes(seed: int) -> Scenario:
+    """A large face-on ahead: its disc is pulled in to hold the box's two
+    front corners. Then one box over two cubes side by side, called a large
+    (a detector does): too wide for one large, it is placed as before."""
+    sc = Scenario(
+        "wide_boxes",
+        [(4.0, 0.0)],
+        seed=seed,
+        must=("front_corners_held", "two_side_by_side", "another_disc"),
+    )
+    for _ in range(3):
+        look(sc, [Obstacle(1.6, 0.15, 2)], (0.0, 0.0, 0.0), 0.5)
+    pose = (0.0, 0.0, 0.0)
+    _, left = sc.camera([Obstacle(3.0, 0.8)], pose, 0.5)
+    _, right = sc.camera([Obstacle(3.0, -0.3)], pose, 0.5)
+    both = (*map(min, left[:2], right[:2]), *map(max, left[2:], right[2:]))
+    sc.pose(sc.t, *pose)
+    sc.observe(u32(sc.t - 50), 2, both)
+    sc.tick(sc.t, *pose)
+    sc.t = u32(sc.t + 100)
+    hold(sc, *pose, 2)
+    return sc
+
+
 def box_fills_view(cls: int, seed: int) -> Scenario:
     """A large box (or a tall column) filling the view: the drone is inside
-    the inflated disc, so it turns in place towards the free side."""
+    the inflated disc, so it turns away; the column's drone, deeper inside,
+    turns in place towards the free side."""
     name = "box_fills_view" if cls == 2 else "column_fills_view"
-    range_from = "range_from_height" if cls == 2 else "range_smaller_of_both"
-    sc = Scenario(
-        name,
-        [(3.0, 0.4)],
-        seed=seed,
-        must=("box_fills_view", range_from, "inside_inflated", "turn_in_place"),
-    )
-    sc.fly(22, [Obstacle(1.05 if cls == 2 else 0.56, 0.0, cls)], (0.0, 0.0, 0.0), noise_px=0.5)
+    must = ("range_from_height",) if cls == 2 else ("range_smaller_of_both", "turn_in_place")
+    sc = Scenario(name, [(3.0, 0.4)], seed=seed, must=("box_fills_view", "inside_inflated", *must))
+    sc.fly(22, [Obstacle(1.0 if cls == 2 else 0.56, 0.0, cls)], (0.0, 0.0, 0.0), noise_px=0.5)
     return sc
 
 
@@ -904,6 +924,7 @@ SCENARIOS = [
     (functools.partial(cut_by_edge, -1), 5),
     (tall_column, 23),
     (placed_twice, 24),
+    (wide_boxes, 29),
     (functools.partial(box_fills_view, 2), 6),
     (functools.partial(box_fills_view, 3), 7),
     (latency, 8),

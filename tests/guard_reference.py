@@ -42,6 +42,7 @@ RISK_FAR_M = 2.5
 RISK_NEAR_M = 0.5
 EDGE_PX = 0.5  # a side edge this close to the border counts as cut
 EDGE_V_PX = 4.0  # ... a top or bottom edge this close
+FACE_ON = 0.9  # a box this share of its class's width across at its nearest edge is face-on
 VIEW_INSET_DEG = 10.0  # "well inside the view"
 VIEW_NEAR_M = 0.4
 VIEW_FAR_M = 3.0
@@ -411,7 +412,26 @@ class GuardPlanner:
                 self.covers.add("box_fills_view")
         # The nearest edge ranged; the centre beyond it by the mean over the
         # rotations of half the footprint's extent along the line of sight.
-        centre = rng + (width + cfg.class_depth[cls]) / math.pi
+        behind = (width + cfg.class_depth[cls]) / math.pi
+        if not cut_left and not cut_right and width > cfg.class_depth[cls]:
+            # Wider than deep: no farther than keeps the front corners, the
+            # box's edges at the nearest edge's depth, inside the disc.
+            h = 0.5 * rng * math.cos(seen) * (xM - xm) / f
+            r = 0.5 * math.hypot(width, cfg.class_depth[cls])
+            q = r * r - (h * math.cos(seen)) ** 2
+            face_on = m.ge(h, FACE_ON * 0.5 * width, "face-on")
+            if not face_on:
+                self.covers.add("askew_average")
+            elif m.gt(q, 0.0, "front corners in reach"):
+                hold = math.sqrt(q) - h * abs(math.sin(seen))
+                m.note(hold, behind, "front corners held")
+                m.note(hold, 0.0, "front corners at the edge")
+                if hold < behind:
+                    behind = max(hold, 0.0)
+                    self.covers.add("front_corners_held")
+            else:
+                self.covers.add("two_side_by_side")
+        centre = rng + behind
         heading = (cam.yaw_deg + bearing) / RAD_TO_DEG
         return cam.x + centre * math.cos(heading), cam.y + centre * math.sin(heading), rng
 

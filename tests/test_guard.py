@@ -36,6 +36,9 @@ BEHAVIOURS = {
     "cut_by_left_edge",
     "cut_by_right_edge",
     "box_fills_view",
+    "front_corners_held",
+    "two_side_by_side",
+    "askew_average",
     # latency compensation
     "pose_interpolated",
     "pose_oldest",
