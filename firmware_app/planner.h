@@ -40,12 +40,13 @@
  *          centre lies half the depth beyond it face-on, half the diagonal
  *          corner-on, (width + depth) / pi on average over the rotations),
  *          radius half the footprint's diagonal. For a class wider than
- *          deep (the large) and a box touching neither side, the centre
- *          lies no farther beyond than keeps the box's two edges, at the
- *          nearest edge's depth, inside the radius: face-on, its front
- *          corners are there, and (width + depth) / pi behind they stuck
- *          out of the disc by 0.13 m; a box too wide for that is two
- *          obstacles side by side, placed as above. Placed from the
+ *          deep (the large) and a box touching neither side and as wide as
+ *          the class face-on (its edges at least 0.9 x the width apart at
+ *          the nearest edge's depth), the centre lies no farther beyond
+ *          than keeps those two edge points inside the radius: face-on,
+ *          its front corners are there, and (width + depth) / pi behind
+ *          they stuck out of the disc by 0.13 m; a box too wide for that is
+ *          two obstacles side by side, placed as above. Placed from the
  *          pose at the frame's capture time (capture_ms, the drone's clock:
  *          the caller subtracts the frame's age), interpolated in a short
  *          pose history (planner_record_pose) - latency compensation.

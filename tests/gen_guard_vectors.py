@@ -369,6 +369,15 @@ def hold(sc: Scenario, x: float, y: float, yaw: float, ticks: int, tick_ms: int 
         sc.t = u32(sc.t + tick_ms)
 
 
+def see(sc: Scenario, cls: int, box, pose, lag_ms=50, score=0.9) -> None:
+    """One control tick at a fixed pose with a frame's box, captured lag_ms
+    before."""
+    sc.pose(sc.t, *pose)
+    sc.observe(u32(sc.t - lag_ms), cls, box, score=score)
+    sc.tick(sc.t, *pose)
+    sc.t = u32(sc.t + 100)
+
+
 def look(
     sc: Scenario, obstacles: list[Obstacle], pose, noise_px=0.0, lag_ms=50, score=0.9, label=None
 ) -> None:
@@ -378,11 +387,8 @@ def look(
     capture."""
     if not sc.ref.history:
         sc.pose(u32(sc.t - lag_ms), *pose)
-    sc.pose(sc.t, *pose)
     cls, box = sc.camera(obstacles, pose, noise_px)
-    sc.observe(u32(sc.t - lag_ms), cls if label is None else label, box, score=score)
-    sc.tick(sc.t, *pose)
-    sc.t = u32(sc.t + 100)
+    see(sc, cls if label is None else label, box, pose, lag_ms, score)
 
 
 def head_on_far(seed: int) -> Scenario:
@@ -478,11 +484,7 @@ def wide_boxes(seed: int) -> Scenario:
     pose = (0.0, 0.0, 0.0)
     _, left = sc.camera([Obstacle(3.0, 0.8)], pose, 0.5)
     _, right = sc.camera([Obstacle(3.0, -0.3)], pose, 0.5)
-    both = (*map(min, left[:2], right[:2]), *map(max, left[2:], right[2:]))
-    sc.pose(sc.t, *pose)
-    sc.observe(u32(sc.t - 50), 2, both)
-    sc.tick(sc.t, *pose)
-    sc.t = u32(sc.t + 100)
+    see(sc, 2, (*map(min, left[:2], right[:2]), *map(max, left[2:], right[2:])), pose)
     hold(sc, *pose, 2)
     return sc
 
@@ -575,13 +577,10 @@ def kept_class(seed: int) -> Scenario:
     keeps the large class, and the cube's boxes are placed as the large box's."""
     sc = Scenario("kept_class", [(3.0, 0.0)], seed=seed, must=("kept_class",))
     large = Obstacle(0.95, 0.8, 2)
+    pose = (0.0, 0.0, 0.0)
     for k in range(6):
-        pose = (0.0, 0.0, 0.0)
-        sc.pose(sc.t, *pose)
         _, box = sc.camera([large], pose, 0.5)
-        sc.observe(u32(sc.t - 50), 2 if k < 2 else 0, box)
-        sc.tick(sc.t, *pose)
-        sc.t = u32(sc.t + 100)
+        see(sc, 2 if k < 2 else 0, box, pose)
     return sc
 
 

@@ -364,6 +364,10 @@ class GuardPlanner:
             else:
                 self.covers.add("empty_frame_out_of_view")
 
+    def _disc_radius(self, cls: int) -> float:
+        """Half the class's footprint diagonal."""
+        return 0.5 * math.hypot(self.cfg.class_width[cls], self.cfg.class_depth[cls])
+
     def _place(self, cls, xm, ym, xM, yM, img_w, img_h, cam) -> tuple[float, float, float]:
         """Where a box puts an obstacle of class cls: centre x, y and range."""
         cfg, m = self.cfg, self.margins
@@ -417,7 +421,7 @@ class GuardPlanner:
             # Wider than deep: no farther than keeps the front corners, the
             # box's edges at the nearest edge's depth, inside the disc.
             h = 0.5 * rng * math.cos(seen) * (xM - xm) / f
-            r = 0.5 * math.hypot(width, cfg.class_depth[cls])
+            r = self._disc_radius(cls)
             q = r * r - (h * math.cos(seen)) ** 2
             face_on = m.ge(h, FACE_ON * 0.5 * width, "face-on")
             if not face_on:
@@ -467,7 +471,7 @@ class GuardPlanner:
             self.covers.add("kept_class")
         elif match >= 0 and sets_class and self.discs[match].cls != cls:
             self.covers.add("class_set_by_better_box")
-        radius = 0.5 * math.hypot(cfg.class_width[keep], cfg.class_depth[keep])
+        radius = self._disc_radius(keep)
         if self._known_ground(ox, oy, KNOWN_INSET_M):
             self.covers.add("known_ground_dropped")
             return
