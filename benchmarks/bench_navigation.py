@@ -146,6 +146,7 @@ def main(args: argparse.Namespace) -> None:
             result.records,
             f"## {cond.name}: {len(jobs)} flights per planner, {runs} seeds per family",
         )
+        table += "\n\n" + bench.format_by_passage(result.records)
         print(f"\n{table}\n")
         tables.append(table)
         folder = args.out / cond.slug

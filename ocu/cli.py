@@ -721,6 +721,7 @@ def _cmd_bench(args: argparse.Namespace) -> int:
         + f", {args.runs} seeds from {args.seed}: {len(records)} flights in {wall:.1f} s "
         f"({workers} processes)",
     )
+    table += "\n\n" + bench.format_by_passage(records)
     print(table)
     header = {
         "configs": [c.header() for c in cfgs],

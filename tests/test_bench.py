@@ -13,7 +13,7 @@ from ocu.protocol import ObstacleClass
 from ocu.sim import bench
 from ocu.sim.lockstep import run_lockstep
 from ocu.sim.oracle import OracleErrors
-from ocu.sim.world import Obstacle, paper_scenario
+from ocu.sim.world import Obstacle, Room, Scenario, paper_scenario
 
 pytestmark = pytest.mark.unit
 
@@ -29,6 +29,7 @@ FIELDS = {
     "path_m",
     "closest_m",
     "final_error_m",
+    "passage_m",
     "deck_stall_s",
     "deck_outage",
 }
@@ -75,6 +76,60 @@ def test_validation_rejects_a_wall_of_obstacles_across_the_room():
     assert bench.layout_problems(sc) == []
 
 
+def _wall_with_gap(gap_m: float, waypoint=(4.0, 0.0)) -> Scenario:
+    """A 2.8 m wide room walled across at x = 2 by two large obstacles (1 m along y)
+    with gap_m between them on the A-B line, and 0.4 - gap_m / 2 at each wall."""
+    half = gap_m / 2 + 0.5
+    wall = (
+        Obstacle(0, ObstacleClass.LARGE, 2.0, half, 0.0),
+        Obstacle(1, ObstacleClass.LARGE, 2.0, -half, 0.0),
+    )
+    room = Room(-1.5, 5.5, -1.4, 1.4)
+    return Scenario("gap", (0.0, 0.0, 0.0), (waypoint,), wall, room)
+
+
+@pytest.mark.parametrize("gap_m", [0.4, 0.6, 0.8])
+def test_passage_width_is_the_gap_the_widest_way_must_pass(gap_m):
+    sc = _wall_with_gap(gap_m)
+    assert bench.layout_problems(sc) == []
+    width = bench.passage_width(sc)
+    # The grid's cells are 0.05 m: the gap measured to a cell or two.
+    assert width == pytest.approx(gap_m, abs=0.1)
+    # The same clearance the validation tests: free just below half of it, not above.
+    assert bench.path_exists(sc, width / 2 - 0.03)
+    assert not bench.path_exists(sc, width / 2 + 0.03)
+
+
+def test_passage_width_grows_with_the_gap_and_ignores_a_waypoint_near_a_box():
+    widths = [bench.passage_width(_wall_with_gap(g)) for g in (0.3, 0.5, 0.7)]
+    assert widths == sorted(widths) and widths[0] < widths[-1] - 0.3
+    # A waypoint 0.35 m short of the wall's face stands no farther from it, yet
+    # the way there is the gap: the waypoint's own clearance does not count.
+    near = _wall_with_gap(0.7, waypoint=(1.4, 0.6))
+    assert bench.passage_width(near) > 1.0  # open water before the wall
+    assert bench.passage_width(_wall_with_gap(0.7)) == pytest.approx(0.7, abs=0.1)
+
+
+def test_records_are_tabled_by_passage_bin():
+    recs = [
+        replace(_record("guard", s, outcome), passage_m=w)
+        for s, (outcome, w) in enumerate(
+            [("timeout", 0.35), ("timeout", 0.45), ("success", 0.48), ("success", 1.2)]
+        )
+    ]
+    table = bench.format_by_passage(recs)
+    assert "| guard | < 0.4 | 1 | 0 (0 %) | 0 | 0 | 1 |" in table
+    assert "| guard | 0.4-0.5 | 2 | 1 (50 %) | 0 | 0 | 1 |" in table
+    assert "| guard | >= 0.8 | 1 | 1 (100 %) |" in table
+    assert "0.5-0.6" not in table  # empty bins are left out
+    assert [bench.passage_bin(w) for w in (0.0, 0.4, 0.79, 0.8)] == [
+        "< 0.4",
+        "0.4-0.5",
+        "0.7-0.8",
+        ">= 0.8",
+    ]
+
+
 def test_bench_across_processes_matches_direct_runs(tmp_path, capsys):
     out = tmp_path / "bench"
     argv = ["bench", "--family", "head-on", "--family", "gap", "--runs", "2"]
@@ -89,10 +144,13 @@ def test_bench_across_processes_matches_direct_runs(tmp_path, capsys):
     records = doc["records"]
     assert len(records) == 4
     assert (out / "success.png").is_file() and (out / "paths_gap.png").is_file()
+    assert (out / "success_by_passage.png").is_file()
+    assert "| paper | >= 0.8 | 4 |" in printed  # head-on and gap: ways round, 0.9 m or more
     cfg = bench.BenchConfig()
     for rec, job in zip(records, bench.family_jobs(["head-on", "gap"], 2), strict=True):
         assert rec.keys() >= FIELDS
         assert rec["outcome"] in bench.OUTCOMES
+        assert rec["passage_m"] == bench.passage_width(job.scenario)
         assert (rec["family"], rec["seed"], rec["scenario"]) == (
             job.family,
             job.seed,
@@ -301,6 +359,7 @@ def _record(planner, seed, outcome="success", time_s=5.0, family="gap", detector
         path_m=4.0,
         closest_m=0.2,
         final_error_m=0.1,
+        passage_m=1.0,
         deck_stall_s=0.0,
         deck_outage=False,
         truth_path=[],

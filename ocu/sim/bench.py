@@ -23,14 +23,15 @@ import math
 import os
 import random
 import statistics
-from collections import deque
 from collections.abc import Callable, Sequence
 from concurrent.futures import ProcessPoolExecutor
 from dataclasses import asdict, dataclass, replace
+from itertools import pairwise
 from multiprocessing import get_context
 from pathlib import Path
 from typing import Any
 
+import cv2
 import numpy as np
 
 from ocu.cpx import FrameFormat
@@ -66,10 +67,13 @@ __all__ = [
     "TimeComparison",
     "compare_times",
     "family_jobs",
+    "format_by_passage",
     "format_comparison",
     "format_summary",
     "format_table",
     "layout_problems",
+    "passage_bin",
+    "passage_width",
     "run_bench",
     "scenario_jobs",
     "stall_length",
@@ -84,6 +88,11 @@ GRID_INFLATION_M = DRONE_RADIUS + 0.1
 #: the field takes one candidate in about 50 (over seeds 0-99: mean 50, most 251),
 #: and at 200 seeds 34 and 66 failed. 2000 fails one seed in 10^17.
 MAX_ATTEMPTS = 2000
+#: m, passage_width's cap and resolution (the grid's cell is coarser).
+PASSAGE_MAX_M = 2.0
+PASSAGE_STEP_M = 0.01
+#: m, the edges of the passage bins of format_by_passage.
+PASSAGE_BINS_M = (0.4, 0.5, 0.6, 0.7, 0.8)
 
 #: The onboard C planner's modes (ocu.firmware.PlannerMode): the paper's
 #: reactive planner, which inflates boxes in pixels (margin_px), and the guard,
@@ -105,22 +114,25 @@ def _signed_distance(fp: Footprint, x: np.ndarray, y: np.ndarray) -> np.ndarray:
     return outside + np.minimum(np.maximum(qx, qy), 0.0)
 
 
-def free_grid(sc: Scenario, inflation: float = GRID_INFLATION_M) -> tuple[np.ndarray, np.ndarray]:
-    """(free (ny, nx) bool, and the cells' centres as (2, ny, nx) x, y), m: a cell is
-    free when its centre is more than `inflation` from every wall, obstacle and clutter."""
+def clearance_grid(sc: Scenario) -> tuple[np.ndarray, np.ndarray]:
+    """(clearance (ny, nx), and the cells' centres as (2, ny, nx) x, y), m: each
+    cell centre's distance to the nearest wall, obstacle or piece of clutter
+    (negative inside one)."""
     r = sc.room
     xs = np.arange(r.x_min + GRID_CELL_M / 2, r.x_max, GRID_CELL_M)
     ys = np.arange(r.y_min + GRID_CELL_M / 2, r.y_max, GRID_CELL_M)
     gx, gy = np.meshgrid(xs, ys)
-    free = (
-        (gx - r.x_min > inflation)
-        & (r.x_max - gx > inflation)
-        & (gy - r.y_min > inflation)
-        & (r.y_max - gy > inflation)
-    )
+    clearance = np.minimum.reduce([gx - r.x_min, r.x_max - gx, gy - r.y_min, r.y_max - gy])
     for fp in sc.footprints() + sc.distractor_footprints():
-        free &= _signed_distance(fp, gx, gy) > inflation
-    return free, np.stack([gx, gy])
+        clearance = np.minimum(clearance, _signed_distance(fp, gx, gy))
+    return clearance, np.stack([gx, gy])
+
+
+def free_grid(sc: Scenario, inflation: float = GRID_INFLATION_M) -> tuple[np.ndarray, np.ndarray]:
+    """(free (ny, nx) bool, and the cells' centres as (2, ny, nx) x, y), m: a cell is
+    free when its centre is more than `inflation` from every wall, obstacle and clutter."""
+    clearance, centres = clearance_grid(sc)
+    return clearance > inflation, centres
 
 
 def _cell(sc: Scenario, x: float, y: float, shape: tuple[int, int]) -> tuple[int, int]:
@@ -129,23 +141,44 @@ def _cell(sc: Scenario, x: float, y: float, shape: tuple[int, int]) -> tuple[int
     return min(max(i, 0), shape[0] - 1), min(max(j, 0), shape[1] - 1)
 
 
+def _one_region(sc: Scenario, free: np.ndarray) -> bool:
+    """Whether the start and every waypoint lie in one 4-connected region of free."""
+    _, labels = cv2.connectedComponents(free.astype(np.uint8), connectivity=4)
+    start = labels[_cell(sc, sc.start[0], sc.start[1], free.shape)]
+    return bool(start) and all(
+        labels[_cell(sc, x, y, free.shape)] == start for x, y in sc.waypoints
+    )
+
+
 def path_exists(sc: Scenario, inflation: float = GRID_INFLATION_M) -> bool:
-    """Whether the start and every waypoint lie in one free region of the grid (BFS)."""
-    free, _ = free_grid(sc, inflation)
-    start = _cell(sc, sc.start[0], sc.start[1], free.shape)
-    if not free[start]:
-        return False
-    seen = np.zeros_like(free)
-    seen[start] = True
-    queue = deque([start])
-    ny, nx = free.shape
-    while queue:
-        i, j = queue.popleft()
-        for a, b in ((i + 1, j), (i - 1, j), (i, j + 1), (i, j - 1)):
-            if 0 <= a < ny and 0 <= b < nx and free[a, b] and not seen[a, b]:
-                seen[a, b] = True
-                queue.append((a, b))
-    return all(seen[_cell(sc, x, y, free.shape)] for x, y in sc.waypoints)
+    """Whether the start and every waypoint lie in one free region of the grid."""
+    return _one_region(sc, free_grid(sc, inflation)[0])
+
+
+def passage_width(sc: Scenario, widest: float = PASSAGE_MAX_M) -> float:
+    """m, the narrowest gap on the widest way from the start through the waypoints:
+    twice the largest clearance that keeps them in one free region of the grid
+    (to GRID_CELL_M or so; `widest` at most, 0 with no way at all). How near a
+    waypoint itself stands to something does not count: the free disc about
+    the start and about each waypoint is open at every clearance (a waypoint
+    0.3 m from a box would otherwise cap every scenario at 0.6 m)."""
+    clearance, (gx, gy) = clearance_grid(sc)
+    endpoints = np.zeros(clearance.shape, dtype=bool)
+    for x, y in (sc.start[:2], *sc.waypoints):
+        own = clearance[_cell(sc, x, y, clearance.shape)]
+        endpoints |= np.hypot(gx - x, gy - y) < own
+    lo, hi = 0.0, widest / 2
+    if not _one_region(sc, (clearance > lo) | endpoints):
+        return 0.0
+    if _one_region(sc, (clearance > hi) | endpoints):
+        return widest
+    while hi - lo > PASSAGE_STEP_M / 2:
+        mid = (lo + hi) / 2
+        if _one_region(sc, (clearance > mid) | endpoints):
+            lo = mid
+        else:
+            hi = mid
+    return round(2 * lo, 3)
 
 
 def layout_problems(sc: Scenario) -> list[str]:
@@ -537,6 +570,8 @@ class FlightRecord:
     path_m: float  # true horizontal path length
     closest_m: float | None  # closest approach, drone disc to an obstacle (None: none)
     final_error_m: float  # true distance to the last waypoint at the end
+    # m, the scenario's passage_width: the narrowest gap of its widest way
+    passage_m: float
     deck_stall_s: float  # s, the deck outage drawn for this flight (0: none)
     # Whether it happened: it starts at the first tick the planner reports
     # risk > 0, which a flight that never sees an obstacle close never has.
@@ -627,6 +662,7 @@ def fly(job: Job, cfg: BenchConfig, detector: Detector | None) -> FlightRecord:
         path_m=out.path_m,
         closest_m=out.min_clearance_m if math.isfinite(out.min_clearance_m) else None,
         final_error_m=out.final_error_m,
+        passage_m=passage_width(job.scenario),
         deck_stall_s=rc.outage_s,
         deck_outage=any(name == "DECK_OUTAGE" for _, name in out.events),
         truth_path=[(round(x, 3), round(y, 3)) for x, y in out.truth_path[::10]],
@@ -833,6 +869,39 @@ def format_table(records: Sequence[FlightRecord], title: str = "") -> str:
     return "\n".join(lines)
 
 
+def passage_bin(width: float, edges: Sequence[float] = PASSAGE_BINS_M) -> str:
+    """The bin of a passage width, m, in words: '< 0.4', '0.4-0.5', ..., '>= 0.8'."""
+    if width < edges[0]:
+        return f"< {edges[0]:g}"
+    for lo, hi in pairwise(edges):
+        if width < hi:
+            return f"{lo:g}-{hi:g}"
+    return f">= {edges[-1]:g}"
+
+
+def _by_passage(records: Sequence[FlightRecord]) -> list[tuple[str, list[FlightRecord]]]:
+    """Records by passage bin, narrowest first (empty bins left out)."""
+    names = [passage_bin(w) for w in (0.0, *PASSAGE_BINS_M)]
+    out: dict[str, list[FlightRecord]] = {n: [] for n in names}
+    for r in records:
+        out[passage_bin(r.passage_m)].append(r)
+    return [(n, rs) for n, rs in out.items() if rs]
+
+
+def format_by_passage(records: Sequence[FlightRecord]) -> str:
+    """A Markdown table per planner and passage bin: how the flights fare by the
+    narrowest gap their scenario's widest way has to pass (passage_width)."""
+    lines = [
+        "By passage (the narrowest gap, m, on the scenario's widest way to its waypoints):",
+        "",
+        *_header(["planner", "passage m"]),
+    ]
+    for planner in _planners(records):
+        mine = [r for r in records if r.planner == planner]
+        lines += [_row([planner, name], rs) for name, rs in _by_passage(mine)]
+    return "\n".join(lines)
+
+
 def save(
     records: Sequence[FlightRecord], folder: Path, header: dict[str, Any] | None = None
 ) -> Path:
@@ -858,7 +927,8 @@ _BARS = ("tab:green", "tab:olive", "tab:cyan")
 
 def plot(records: Sequence[FlightRecord], jobs: Sequence[Job], folder: Path) -> list[Path]:
     """paths_<family>.png (top views of the first scenarios of each family or named
-    scenario, with the true paths coloured by outcome) and success.png (per family)."""
+    scenario, with the true paths coloured by outcome), success.png (per family)
+    and success_by_passage.png (per passage bin)."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -940,6 +1010,27 @@ def plot(records: Sequence[FlightRecord], jobs: Sequence[Job], folder: Path) -> 
     ax.tick_params(axis="x", labelsize=8)
     fig.tight_layout()
     path = folder / "success.png"
+    fig.savefig(path, dpi=100)
+    plt.close(fig)
+    out.append(path)
+    bins = _by_passage(records)
+    fig, ax = plt.subplots(figsize=(1.2 * len(bins) * len(planners) + 2, 3.5))
+    for k, planner in enumerate(planners):
+        mine = [[r for r in rs if r.planner == planner] for _, rs in bins]
+        rates = [100 * sum(r.outcome == "success" for r in m) / len(m) if m else 0.0 for m in mine]
+        xs = [i + (k - (len(planners) - 1) / 2) * width for i in range(len(bins))]
+        ax.bar(xs, rates, width, label=planner, color=_BARS[k % len(_BARS)])
+        for x, m, rate in zip(xs, mine, rates, strict=True):
+            ax.text(x, rate + 1, str(len(m)), ha="center", fontsize=6)
+    ax.set_xticks(range(len(bins)), [n for n, _ in bins])
+    if len(planners) > 1:
+        ax.legend(fontsize=7)
+    ax.set_ylim(0, 105)
+    ax.set_xlabel("passage (m): the narrowest gap on the scenario's widest way")
+    ax.set_ylabel("success (%)")
+    ax.set_title("success by passage (the number of flights above each bar)")
+    fig.tight_layout()
+    path = folder / "success_by_passage.png"
     fig.savefig(path, dpi=100)
     plt.close(fig)
     out.append(path)
