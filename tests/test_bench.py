@@ -30,6 +30,7 @@ FIELDS = {
     "closest_m",
     "final_error_m",
     "passage_m",
+    "hit",
     "deck_stall_s",
     "deck_outage",
 }
@@ -151,6 +152,7 @@ def test_bench_across_processes_matches_direct_runs(tmp_path, capsys):
         assert rec.keys() >= FIELDS
         assert rec["outcome"] in bench.OUTCOMES
         assert rec["passage_m"] == bench.passage_width(job.scenario)
+        assert (rec["hit"] is not None) == (rec["outcome"] == "collision")
         assert (rec["family"], rec["seed"], rec["scenario"]) == (
             job.family,
             job.seed,
@@ -360,6 +362,7 @@ def _record(planner, seed, outcome="success", time_s=5.0, family="gap", detector
         closest_m=0.2,
         final_error_m=0.1,
         passage_m=1.0,
+        hit="large" if outcome == "collision" else None,
         deck_stall_s=0.0,
         deck_outage=False,
         truth_path=[],
@@ -389,7 +392,17 @@ def test_completion_times_are_compared_over_flights_both_complete():
     table = bench.format_table(records)
     assert "| gap | 2 | 4.50 | 6.50 | 1.444 |" in table
     assert "| guard | gap | 5 | 4 (80 %) | 1 | 0 | 0 |" in table
+    assert "Collisions by the class of the obstacle hit: guard large 1." in table
     assert "Completion time" not in bench.format_table(records[:1])
+    assert "Collisions by" not in bench.format_table(records[:1])
+
+
+def test_a_collision_names_the_class_of_the_obstacle_hit():
+    sc = _wall_with_gap(0.5)
+    assert bench._hit(sc, 1) == "large" and bench._hit(sc, None) is None
+    cube = replace(sc, obstacles=(replace(sc.obstacles[0], cls=ObstacleClass.CUBE),))
+    assert bench._hit(cube, 0) == "cube"
+    assert bench._hit(cube, 1) is None  # no such obstacle
 
 
 def test_summary_has_a_row_per_configuration():

@@ -23,6 +23,7 @@ import math
 import os
 import random
 import statistics
+from collections import Counter
 from collections.abc import Callable, Sequence
 from concurrent.futures import ProcessPoolExecutor
 from dataclasses import asdict, dataclass, replace
@@ -572,6 +573,9 @@ class FlightRecord:
     final_error_m: float  # true distance to the last waypoint at the end
     # m, the scenario's passage_width: the narrowest gap of its widest way
     passage_m: float
+    # The class of the obstacle a collision touched ('cube', 'short', 'large',
+    # 'column'); None without one (a crash touches the furniture or a wall).
+    hit: str | None
     deck_stall_s: float  # s, the deck outage drawn for this flight (0: none)
     # Whether it happened: it starts at the first tick the planner reports
     # risk > 0, which a flight that never sees an obstacle close never has.
@@ -647,6 +651,12 @@ def classify(out: Any) -> str:
     return "timeout"
 
 
+def _hit(sc: Scenario, obstacle_id: int | None) -> str | None:
+    """The class name of the obstacle with that id, lower case (None: none)."""
+    cls = next((o.cls for o in sc.obstacles if o.id == obstacle_id), None)
+    return None if cls is None else cls.name.lower()
+
+
 def fly(job: Job, cfg: BenchConfig, detector: Detector | None) -> FlightRecord:
     rc = run_config(job, cfg)
     out = run_lockstep(rc, detector)
@@ -663,6 +673,7 @@ def fly(job: Job, cfg: BenchConfig, detector: Detector | None) -> FlightRecord:
         closest_m=out.min_clearance_m if math.isfinite(out.min_clearance_m) else None,
         final_error_m=out.final_error_m,
         passage_m=passage_width(job.scenario),
+        hit=_hit(job.scenario, out.collision_with),
         deck_stall_s=rc.outage_s,
         deck_outage=any(name == "DECK_OUTAGE" for _, name in out.events),
         truth_path=[(round(x, 3), round(y, 3)) for x, y in out.truth_path[::10]],
@@ -861,6 +872,13 @@ def format_table(records: Sequence[FlightRecord], title: str = "") -> str:
         if len(groups) > 1:
             groups.append(("all", [r for _, rs in groups for r in rs]))
         lines += [_row([planner, name], rs) for name, rs in groups]
+    hits = [
+        f"{planner} " + ", ".join(f"{name} {n}" for name, n in count.most_common())
+        for planner in _planners(records)
+        if (count := Counter(r.hit for r in records if r.planner == planner and r.hit))
+    ]
+    if hits:
+        lines += ["", "Collisions by the class of the obstacle hit: " + "; ".join(hits) + "."]
     if {"paper", "guard"} <= set(_planners(records)):
         groups = _groups(records)
         if len(groups) > 1:
