@@ -1026,8 +1026,9 @@ def build_parser() -> argparse.ArgumentParser:
         description=textwrap.fill(
             "Generates scenarios of each family from seeds (see --list) and flies them in "
             "the deterministic lockstep simulator, spread over processes; prints outcomes "
-            "per planner and family and writes results.json (a header with the configs, then "
-            "one record per flight), table.md and plots.",
+            "per planner and family, and per passage (the narrowest gap, m, on a scenario's "
+            "widest way to its waypoints), and writes results.json (a header with the "
+            "configs, then one record per flight), table.md and plots.",
             width=78,
         ),
     )
