@@ -27,6 +27,7 @@ from collections import Counter
 from collections.abc import Callable, Sequence
 from concurrent.futures import ProcessPoolExecutor
 from dataclasses import asdict, dataclass, replace
+from functools import lru_cache
 from itertools import pairwise
 from multiprocessing import get_context
 from pathlib import Path
@@ -156,13 +157,15 @@ def path_exists(sc: Scenario, inflation: float = GRID_INFLATION_M) -> bool:
     return _one_region(sc, free_grid(sc, inflation)[0])
 
 
+@lru_cache(maxsize=512)
 def passage_width(sc: Scenario, widest: float = PASSAGE_MAX_M) -> float:
     """m, the narrowest gap on the widest way from the start through the waypoints:
     twice the largest clearance that keeps them in one free region of the grid
     (to GRID_CELL_M or so; `widest` at most, 0 with no way at all). How near a
     waypoint itself stands to something does not count: the free disc about
     the start and about each waypoint is open at every clearance (a waypoint
-    0.3 m from a box would otherwise cap every scenario at 0.6 m)."""
+    0.3 m from a box would otherwise cap every scenario at 0.6 m). Cached: each
+    scenario is flown once per planner and condition."""
     clearance, (gx, gy) = clearance_grid(sc)
     endpoints = np.zeros(clearance.shape, dtype=bool)
     for x, y in (sc.start[:2], *sc.waypoints):
@@ -943,6 +946,41 @@ _LINE_NAMES = ("solid", "dashed", "dotted")
 _BARS = ("tab:green", "tab:olive", "tab:cyan")
 
 
+def _success_bars(
+    plt: Any,
+    groups: Sequence[tuple[str, Sequence[FlightRecord]]],
+    planners: Sequence[str],
+    path: Path,
+    title: str,
+    xlabel: str | None = None,
+) -> Path:
+    """path: a bar per planner and group, its success in %; with an x label, the
+    number of flights above each bar."""
+    fig, ax = plt.subplots(figsize=(1.2 * len(groups) * len(planners) + 2, 3.5))
+    width = 0.8 / len(planners)
+    for k, planner in enumerate(planners):
+        mine = [[r for r in rs if r.planner == planner] for _, rs in groups]
+        rates = [100 * sum(r.outcome == "success" for r in m) / len(m) if m else 0.0 for m in mine]
+        xs = [i + (k - (len(planners) - 1) / 2) * width for i in range(len(groups))]
+        ax.bar(xs, rates, width, label=planner, color=_BARS[k % len(_BARS)])
+        if xlabel:
+            for x, m, rate in zip(xs, mine, rates, strict=True):
+                ax.text(x, rate + 1, str(len(m)), ha="center", fontsize=6)
+    ax.set_xticks(range(len(groups)), [n for n, _ in groups])
+    if len(planners) > 1:
+        ax.legend(fontsize=7)
+    ax.set_ylim(0, 105 if xlabel else 100)
+    if xlabel:
+        ax.set_xlabel(xlabel)
+    ax.set_ylabel("success (%)")
+    ax.set_title(title)
+    ax.tick_params(axis="x", labelsize=8)
+    fig.tight_layout()
+    fig.savefig(path, dpi=100)
+    plt.close(fig)
+    return path
+
+
 def plot(records: Sequence[FlightRecord], jobs: Sequence[Job], folder: Path) -> list[Path]:
     """paths_<family>.png (top views of the first scenarios of each family or named
     scenario, with the true paths coloured by outcome), success.png (per family)
@@ -1009,47 +1047,23 @@ def plot(records: Sequence[FlightRecord], jobs: Sequence[Job], folder: Path) -> 
         fig.savefig(path, dpi=100)
         plt.close(fig)
         out.append(path)
-    groups = _groups(records)
-    fig, ax = plt.subplots(figsize=(1.2 * len(groups) * len(planners) + 2, 3.5))
-    width = 0.8 / len(planners)
-    for k, planner in enumerate(planners):
-        rates = [
-            100 * sum(r.outcome == "success" for r in mine) / len(mine) if mine else 0.0
-            for mine in ([r for r in rs if r.planner == planner] for _, rs in groups)
-        ]
-        xs = [i + (k - (len(planners) - 1) / 2) * width for i in range(len(groups))]
-        ax.bar(xs, rates, width, label=planner, color=_BARS[k % len(_BARS)])
-    ax.set_xticks(range(len(groups)), [n for n, _ in groups])
-    if len(planners) > 1:
-        ax.legend(fontsize=7)
-    ax.set_ylim(0, 100)
-    ax.set_ylabel("success (%)")
-    ax.set_title(f"success per family ({len(records)} flights)")
-    ax.tick_params(axis="x", labelsize=8)
-    fig.tight_layout()
-    path = folder / "success.png"
-    fig.savefig(path, dpi=100)
-    plt.close(fig)
-    out.append(path)
-    bins = _by_passage(records)
-    fig, ax = plt.subplots(figsize=(1.2 * len(bins) * len(planners) + 2, 3.5))
-    for k, planner in enumerate(planners):
-        mine = [[r for r in rs if r.planner == planner] for _, rs in bins]
-        rates = [100 * sum(r.outcome == "success" for r in m) / len(m) if m else 0.0 for m in mine]
-        xs = [i + (k - (len(planners) - 1) / 2) * width for i in range(len(bins))]
-        ax.bar(xs, rates, width, label=planner, color=_BARS[k % len(_BARS)])
-        for x, m, rate in zip(xs, mine, rates, strict=True):
-            ax.text(x, rate + 1, str(len(m)), ha="center", fontsize=6)
-    ax.set_xticks(range(len(bins)), [n for n, _ in bins])
-    if len(planners) > 1:
-        ax.legend(fontsize=7)
-    ax.set_ylim(0, 105)
-    ax.set_xlabel("passage (m): the narrowest gap on the scenario's widest way")
-    ax.set_ylabel("success (%)")
-    ax.set_title("success by passage (the number of flights above each bar)")
-    fig.tight_layout()
-    path = folder / "success_by_passage.png"
-    fig.savefig(path, dpi=100)
-    plt.close(fig)
-    out.append(path)
+    out.append(
+        _success_bars(
+            plt,
+            _groups(records),
+            planners,
+            folder / "success.png",
+            f"success per family ({len(records)} flights)",
+        )
+    )
+    out.append(
+        _success_bars(
+            plt,
+            _by_passage(records),
+            planners,
+            folder / "success_by_passage.png",
+            "success by passage (the number of flights above each bar)",
+            xlabel="passage (m): the narrowest gap on the scenario's widest way",
+        )
+    )
     return out
