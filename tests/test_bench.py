@@ -416,6 +416,35 @@ def test_summary_has_a_row_per_configuration():
     assert lines[2].startswith("| paper, oracle RAW | 2 | 1 (50 %) | 1 | 0 | 0 | 5.00 |")
     assert lines[3].startswith("| guard, oracle RAW | 1 | 0 (0 %) | 0 | 0 | 1 | - |")
     assert len(lines) == 4  # no row for no records
+    # Every row has as many cells as the header, the interval last.
+    assert {line.count("|") for line in lines} == {lines[0].count("|")}
+    assert lines[0].endswith("| success 95 % |")
+    assert lines[2].endswith("| 9-91 % |") and lines[3].endswith("| 0-79 % |")
+
+
+@pytest.mark.parametrize(
+    ("successes", "runs", "low", "high"),
+    # Wilson's 95 % intervals as tables of them print them (e.g. Newcombe 1998).
+    [
+        (0, 10, 0.0, 0.2775),
+        (5, 10, 0.2366, 0.7634),
+        (10, 10, 0.7225, 1.0),
+        (81, 263, 0.2553, 0.3662),
+        (20, 20, 0.8389, 1.0),
+    ],
+)
+def test_the_success_interval_is_wilsons(successes, runs, low, high):
+    lo, hi = bench.wilson_interval(successes, runs)
+    assert lo == pytest.approx(low, abs=1e-4) and hi == pytest.approx(high, abs=1e-4)
+
+
+def test_the_success_interval_narrows_with_the_runs_and_rejects_nonsense():
+    wide = bench.wilson_interval(9, 10)
+    narrow = bench.wilson_interval(270, 300)
+    assert wide[0] < narrow[0] < 0.9 < narrow[1] < wide[1]
+    for successes, runs in [(1, 0), (-1, 5), (6, 5)]:
+        with pytest.raises(ValueError, match="successes"):
+            bench.wilson_interval(successes, runs)
 
 
 def test_the_fence_is_on_for_the_guard_and_named_when_off() -> None:

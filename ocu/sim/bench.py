@@ -79,6 +79,7 @@ __all__ = [
     "run_bench",
     "scenario_jobs",
     "stall_length",
+    "wilson_interval",
 ]
 
 #: m, how far the start and the waypoints stay from any obstacle or clutter.
@@ -752,8 +753,27 @@ def _mean(values: Sequence[float | None]) -> str:
 
 
 _COLUMNS = (
-    "| runs | success | collision | crash | timeout | time s | path m | closest m | final error m |"
+    "| runs | success | collision | crash | timeout | time s | path m | closest m "
+    "| final error m | success 95 % |"
 )
+
+#: The normal quantile of a two-sided 95 % interval.
+_Z95 = 1.959964
+
+
+def wilson_interval(successes: int, runs: int, z: float = _Z95) -> tuple[float, float]:
+    """The Wilson score interval of a success rate, (low, high) in [0, 1]: where
+    the rate of the flights' population lies at the confidence z stands for (95 %
+    by default), given successes of runs. Unlike p +- z sqrt(p (1 - p) / n) it
+    stays inside [0, 1] and is not empty at 0 or all successes: 20 of 20 gives
+    0.84-1, so a table of 20 flights cannot show a 98 % target met."""
+    if runs <= 0 or not 0 <= successes <= runs:
+        raise ValueError(f"need 0 <= successes <= runs and runs > 0, not {successes} of {runs}")
+    p = successes / runs
+    z2 = z * z
+    centre = (p + z2 / (2 * runs)) / (1 + z2 / runs)
+    half = z / (1 + z2 / runs) * math.sqrt(p * (1 - p) / runs + z2 / (4 * runs * runs))
+    return max(0.0, centre - half), min(1.0, centre + half)
 
 
 def _row(leading: Sequence[str], rs: Sequence[FlightRecord]) -> str:
@@ -767,13 +787,19 @@ def _row(leading: Sequence[str], rs: Sequence[FlightRecord]) -> str:
         + f"{len(rs)} | {counts[0]} ({100 * counts[0] / len(rs):.0f} %) | "
         + " | ".join(str(c) for c in counts[1:])
         + f" | {_mean([r.time_s for r in ok])} | {_mean([r.path_m for r in ok])} "
-        f"| {_mean([r.closest_m for r in rs])} | {_mean([r.final_error_m for r in rs])} |"
+        f"| {_mean([r.closest_m for r in rs])} | {_mean([r.final_error_m for r in rs])} "
+        f"| {_percent_range(wilson_interval(counts[0], len(rs)))} |"
     )
+
+
+def _percent_range(interval: tuple[float, float]) -> str:
+    low, high = interval
+    return f"{100 * low:.0f}-{100 * high:.0f} %"
 
 
 def _header(leading: Sequence[str]) -> list[str]:
     cells = "".join(f"| {c} " for c in leading)
-    return [cells + _COLUMNS, "|---" * (len(leading) + 9) + "|"]
+    return [cells + _COLUMNS, "|---" * (len(leading) + _COLUMNS.count("|") - 1) + "|"]
 
 
 def format_summary(
