@@ -335,6 +335,9 @@ static float wrap_deg(float a) {
  * from an edge they did not reach, and it was hit. */
 #define GUARD_EDGE_PX 0.5f
 #define GUARD_EDGE_V_PX 4.0f
+/* A box cut at the top or bottom, and so ranged by its width, whose side is
+ * this close to the border (px) may be cut there too: it places no disc. */
+#define GUARD_NEAR_SIDE_PX 8.0f
 /* In-view test for forgetting: inside the view by this much, and a disc
  * surface between these distances (nearer, its base may be out of view). */
 #define GUARD_VIEW_INSET_DEG 10.0f
@@ -605,16 +608,22 @@ static void guard_observe_box(planner_t *p, int cls, float xm, float ym, float x
    * it keeps a disc it matches alive, where it is. Cut by one side only (the
    * drone is beside it), it places no new disc: such discs lay 0.2-0.4 m
    * behind the obstacle and, remembered, blocked free ways. One filling the
-   * view still does: something is right in front. */
+   * view still does: something is right in front. Ranged by its width, a
+   * box counts as cut by a side within GUARD_NEAR_SIDE_PX of it: a
+   * detector's edges are a few px off, and a sliver of an obstacle cut by
+   * the border, taken for all of its width, was ranged 1-2 m too far (with
+   * 3 px of jitter, such discs closed both ways round a `gap`'s pair). */
   planner_disc_t *d;
-  const bool cut_badly = cut.vertical && (cut.left || cut.right);
+  const bool near_left = xm <= GUARD_NEAR_SIDE_PX;
+  const bool near_right = xM >= img_w - GUARD_NEAR_SIDE_PX;
+  const bool cut_badly = cut.vertical && (near_left || near_right);
   if (cut_badly && match >= 0) {
     d = &g->discs[match];
     d->seen_ms = capture_ms;
     d->misses = 0;
     return;
   }
-  if (cut_badly && !(cut.left && cut.right)) {
+  if (cut_badly && !(near_left && near_right)) {
     return; /* from beside: nothing new */
   }
   if (match < 0 && score < cfg->new_score) {

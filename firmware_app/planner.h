@@ -34,7 +34,12 @@
  *          or bottom ranges nothing well (the drone is beside or close to
  *          the obstacle): it keeps a disc it matches alive, where it is;
  *          unmatched, it places a new one only if it fills the view (cut by
- *          both sides: something is right in front), not from beside.
+ *          both sides: something is right in front), not from beside. For
+ *          this a box cut at the top or bottom, ranged by its width, counts
+ *          as cut by a side within 8 px of it: a detector's edges are a few
+ *          px off, and a sliver of an obstacle cut by the border, taken for
+ *          its whole width, was ranged 1-2 m too far (with 3 px of jitter
+ *          such discs closed both ways round a pair of obstacles).
  *  [guard] the obstacle is a disc: centre range + (width + depth) / pi
  *          along the box's bearing (the box ranges the nearest edge; the
  *          centre lies half the depth beyond it face-on, half the diagonal

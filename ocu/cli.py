@@ -1028,8 +1028,8 @@ def build_parser() -> argparse.ArgumentParser:
             "the deterministic lockstep simulator, spread over processes; prints outcomes "
             "per planner and family, and per passage (the narrowest gap, m, on a scenario's "
             "widest way to its waypoints), each success rate with its 95 % interval "
-            "(Wilson's: 20 of 20 flights only say 84-100 %), and writes results.json (a header with the "
-            "configs, then one record per flight), table.md and plots.",
+            "(Wilson's: 20 of 20 flights only say 84-100 %), and writes results.json (a "
+            "header with the configs, then one record per flight), table.md and plots.",
             width=78,
         ),
     )

@@ -23,6 +23,7 @@ ones try the next seed otherwise.
 
 from __future__ import annotations
 
+import argparse
 import functools
 import itertools
 import json
@@ -453,6 +454,27 @@ def tall_column(seed: int) -> Scenario:
     column = Obstacle(1.2, -0.15, 3)
     for _ in range(3):
         look(sc, [column], (0.0, 0.0, 0.0), 0.5)
+    hold(sc, 0.0, 0.0, 0.0, 2)
+    return sc
+
+
+def near_side(seed: int) -> Scenario:
+    """A cube close ahead and to the right, its box cut by the image's bottom
+    and so ranged by its width: with its right side 5 px short of the border
+    it may be cut there too, and places nothing; 20 px short, it places the
+    disc, which the drone then steers round."""
+    sc = Scenario(
+        "near_side",
+        [(3.0, 0.0)],
+        seed=seed,
+        must=("near_side_ranges_nothing", "cut_box_places_nothing", "range_from_width"),
+    )
+    sc.pose(u32(sc.t - 50), 0.0, 0.0, 0.0)
+    for _ in range(2):
+        see(sc, 0, (233.0, 60.0, 319.0, 244.0), (0.0, 0.0, 0.0))
+    hold(sc, 0.0, 0.0, 0.0, 2)
+    for _ in range(2):
+        see(sc, 0, (218.0, 60.0, 304.0, 244.0), (0.0, 0.0, 0.0))
     hold(sc, 0.0, 0.0, 0.0, 2)
     return sc
 
@@ -923,6 +945,7 @@ SCENARIOS = [
     (functools.partial(cut_by_edge, -1), 5),
     (tall_column, 23),
     (placed_twice, 24),
+    (near_side, 30),
     (wide_boxes, 29),
     (functools.partial(box_fills_view, 2), 6),
     (functools.partial(box_fills_view, 3), 7),
@@ -995,7 +1018,16 @@ def dumps(data: dict[str, Any]) -> str:
 
 
 def main(argv: list[str]) -> int:
-    out = Path(argv[1]) if len(argv) > 1 else OUT
+    parser = argparse.ArgumentParser(
+        prog="gen_guard_vectors.py",
+        description="Writes the guard mode's worked vectors, computed by the float64 "
+        "reference (tests/guard_reference.py), for tests/test_guard.py and the QEMU "
+        "target test to replay.",
+    )
+    parser.add_argument(
+        "out", nargs="?", type=Path, default=OUT, help="default: tests/vectors/guard_vectors.json"
+    )
+    out = parser.parse_args(argv[1:]).out
     data = build(log=lambda line: print(line, file=sys.stderr))
     out.write_text(dumps(data))
     calls = [c for s in data["scenarios"] for c in s["calls"]]

@@ -42,6 +42,7 @@ RISK_FAR_M = 2.5
 RISK_NEAR_M = 0.5
 EDGE_PX = 0.5  # a side edge this close to the border counts as cut
 EDGE_V_PX = 4.0  # ... a top or bottom edge this close
+NEAR_SIDE_PX = 8.0  # ranged by its width, a box with a side this close places nothing
 FACE_ON = 0.9  # a box this share of its class's width across at its nearest edge is face-on
 VIEW_INSET_DEG = 10.0  # "well inside the view"
 VIEW_NEAR_M = 0.4
@@ -475,9 +476,17 @@ class GuardPlanner:
         if self._known_ground(ox, oy, KNOWN_INSET_M):
             self.covers.add("known_ground_dropped")
             return
-        cut_side = xm <= EDGE_PX or xM >= img_w - EDGE_PX
+        # Ranged by its width (cut at the top or bottom), a box with a side
+        # near the border may be cut there too: its width is no measure.
+        self.margins.note_input(xm, NEAR_SIDE_PX, "near left")
+        self.margins.note_input(xM, img_w - NEAR_SIDE_PX, "near right")
+        near_left = xm <= NEAR_SIDE_PX
+        near_right = xM >= img_w - NEAR_SIDE_PX
+        cut_side = near_left or near_right
         cut_vertical = ym <= EDGE_V_PX or yM >= img_h - EDGE_V_PX
-        fills_view = xm <= EDGE_PX and xM >= img_w - EDGE_PX
+        fills_view = near_left and near_right
+        if cut_vertical and cut_side and not (xm <= EDGE_PX or xM >= img_w - EDGE_PX):
+            self.covers.add("near_side_ranges_nothing")
         if match < 0 and cut_side and cut_vertical and not fills_view:
             # Beside an obstacle: ranges nothing well, places nothing.
             self.covers.add("cut_box_places_nothing")

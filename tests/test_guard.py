@@ -85,6 +85,7 @@ BEHAVIOURS = {
     "known_ground_dropped",
     "cut_box_keeps_disc",
     "cut_box_places_nothing",
+    "near_side_ranges_nothing",
     # waypoints and refusals
     "waypoint_reached",
     "final_reached",
@@ -367,6 +368,18 @@ def test_release_ms_zero_releases_the_side_on_the_first_free_tick():
     # Past the cube and beside it, the bearing is free at once.
     rc, out = _tick(planner, 1010, 2.5, 1.0, 0.0)
     assert rc == lib.PLANNER_OK and out.v_rep == 0.0
+
+
+@pytest.mark.parametrize(("short_px", "placed"), [(5.0, False), (8.0, False), (9.0, True)])
+def test_a_box_ranged_by_its_width_needs_both_sides_clear_of_the_border(short_px, placed):
+    """Cut by the bottom, a box is ranged by its width; one side within 8 px
+    of the border may be cut there too (a sliver taken for the whole width,
+    ranged 1-2 m too far), so it places no disc."""
+    planner = _guard_planner()
+    planner.record_pose(1000, 0.0, 0.0, 0.0)
+    right = IMG[0] - short_px
+    planner.observe(0, (right - 86.0, 60.0, right, IMG[1]), *IMG, capture_ms=1000)
+    assert (len(planner.discs()) == 1) is placed
 
 
 _script = st.lists(
