@@ -458,6 +458,9 @@ static void guard_observe_none(planner_t *p, float img_w, const planner_pose_t *
 typedef struct {
   bool left, right;
   bool vertical; /* the top or the bottom */
+  /* A side within GUARD_NEAR_SIDE_PX of the border: with the top or bottom
+   * cut, the box may be cut there too. */
+  bool near_left, near_right;
 } box_cuts_t;
 
 static box_cuts_t box_cuts(float xm, float ym, float xM, float yM, float img_w,
@@ -466,6 +469,8 @@ static box_cuts_t box_cuts(float xm, float ym, float xM, float yM, float img_w,
       .left = xm <= GUARD_EDGE_PX,
       .right = xM >= img_w - GUARD_EDGE_PX,
       .vertical = ym <= GUARD_EDGE_V_PX || yM >= img_h - GUARD_EDGE_V_PX,
+      .near_left = xm <= GUARD_NEAR_SIDE_PX,
+      .near_right = xM >= img_w - GUARD_NEAR_SIDE_PX,
   };
   return cut;
 }
@@ -614,16 +619,14 @@ static void guard_observe_box(planner_t *p, int cls, float xm, float ym, float x
    * the border, taken for all of its width, was ranged 1-2 m too far (with
    * 3 px of jitter, such discs closed both ways round a `gap`'s pair). */
   planner_disc_t *d;
-  const bool near_left = xm <= GUARD_NEAR_SIDE_PX;
-  const bool near_right = xM >= img_w - GUARD_NEAR_SIDE_PX;
-  const bool cut_badly = cut.vertical && (near_left || near_right);
+  const bool cut_badly = cut.vertical && (cut.near_left || cut.near_right);
   if (cut_badly && match >= 0) {
     d = &g->discs[match];
     d->seen_ms = capture_ms;
     d->misses = 0;
     return;
   }
-  if (cut_badly && !(near_left && near_right)) {
+  if (cut_badly && !(cut.near_left && cut.near_right)) {
     return; /* from beside: nothing new */
   }
   if (match < 0 && score < cfg->new_score) {

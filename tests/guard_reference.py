@@ -482,16 +482,16 @@ class GuardPlanner:
         self.margins.note_input(xM, img_w - NEAR_SIDE_PX, "near right")
         near_left = xm <= NEAR_SIDE_PX
         near_right = xM >= img_w - NEAR_SIDE_PX
-        cut_side = near_left or near_right
+        near_side = near_left or near_right
         cut_vertical = ym <= EDGE_V_PX or yM >= img_h - EDGE_V_PX
         fills_view = near_left and near_right
-        if cut_vertical and cut_side and not (xm <= EDGE_PX or xM >= img_w - EDGE_PX):
+        if cut_vertical and near_side and not (xm <= EDGE_PX or xM >= img_w - EDGE_PX):
             self.covers.add("near_side_ranges_nothing")
-        if match < 0 and cut_side and cut_vertical and not fills_view:
+        if match < 0 and near_side and cut_vertical and not fills_view:
             # Beside an obstacle: ranges nothing well, places nothing.
             self.covers.add("cut_box_places_nothing")
             return
-        if match >= 0 and cut_side and cut_vertical:
+        if match >= 0 and near_side and cut_vertical:
             # Ranges nothing well: keeps the disc it matches alive, in place.
             d = self.discs[match]
             d.seen_ms = u32(capture_ms)

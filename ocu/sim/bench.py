@@ -979,8 +979,9 @@ def _success_bars(
     path: Path,
     title: str,
     xlabel: str | None = None,
+    counts: bool = False,
 ) -> Path:
-    """path: a bar per planner and group, its success in %; with an x label, the
+    """path: a bar per planner and group, its success in %; with counts, the
     number of flights above each bar."""
     fig, ax = plt.subplots(figsize=(1.2 * len(groups) * len(planners) + 2, 3.5))
     width = 0.8 / len(planners)
@@ -989,13 +990,13 @@ def _success_bars(
         rates = [100 * sum(r.outcome == "success" for r in m) / len(m) if m else 0.0 for m in mine]
         xs = [i + (k - (len(planners) - 1) / 2) * width for i in range(len(groups))]
         ax.bar(xs, rates, width, label=planner, color=_BARS[k % len(_BARS)])
-        if xlabel:
+        if counts:
             for x, m, rate in zip(xs, mine, rates, strict=True):
                 ax.text(x, rate + 1, str(len(m)), ha="center", fontsize=6)
     ax.set_xticks(range(len(groups)), [n for n, _ in groups])
     if len(planners) > 1:
         ax.legend(fontsize=7)
-    ax.set_ylim(0, 105 if xlabel else 100)
+    ax.set_ylim(0, 105 if counts else 100)  # room for the counts
     if xlabel:
         ax.set_xlabel(xlabel)
     ax.set_ylabel("success (%)")
@@ -1090,6 +1091,7 @@ def plot(records: Sequence[FlightRecord], jobs: Sequence[Job], folder: Path) -> 
             folder / "success_by_passage.png",
             "success by passage (the number of flights above each bar)",
             xlabel="passage (m): the narrowest gap on the scenario's widest way",
+            counts=True,
         )
     )
     return out
