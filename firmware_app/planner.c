@@ -475,6 +475,12 @@ static box_cuts_t box_cuts(float xm, float ym, float xM, float yM, float img_w,
   return cut;
 }
 
+int planner_box_in_full_view(float xm, float ym, float xM, float yM, float img_w,
+                             float img_h) {
+  const box_cuts_t cut = box_cuts(xm, ym, xM, yM, img_w, img_h);
+  return !cut.left && !cut.right && !cut.vertical;
+}
+
 /* Where a box puts an obstacle of class cls: the centre, world frame. */
 static void place(const planner_config_t *cfg, int cls, float xm, float ym,
                   float xM, float yM, float img_w, box_cuts_t cut,

@@ -322,6 +322,15 @@ int planner_observe(planner_t *p, int cls, float xm, float ym, float xM,
                     float yM, float img_w, float img_h, float score,
                     uint32_t capture_ms);
 
+/* 1 when a box touches none of the image's borders as the guard counts them
+ * (a side within 0.5 px, the top or bottom within 4 px), else 0. Such a box
+ * is ranged by its height and centred on itself, and a camera below the
+ * flight height sizes it as well as one at it (a pinhole sizes a vertical
+ * edge by its depth alone): the state machine hands the guard the boxes of
+ * its climb only when they are in full view. */
+int planner_box_in_full_view(float xm, float ym, float xM, float yM, float img_w,
+                             float img_h);
+
 /* Keeps the pose estimate at now_ms for latency compensation, at most one
  * every PLANNER_HISTORY_PERIOD_MS; a non-finite pose is ignored. Call it
  * every tick, flying or not (cheap in both modes). */

@@ -241,15 +241,25 @@ static bool handle_detection(sm_t *sm, uint32_t now_ms,
    * age, less nothing for the radio (a few ms). */
   const uint32_t capture_ms =
       det->age_ms == NAV_AGE_UNKNOWN ? now_ms : now_ms - det->age_ms;
-  /* A frame of the climb is seen from below the flight height: the guard
-   * would range a box cut at the top from its width and place it short, so
-   * it does not get it (it still counts as perception). The paper mode reads
-   * only the box's width, and gets every frame as it always has. */
+  /* A frame of the climb is seen from below the flight height. A box cut
+   * at its top there would be ranged from its width and placed short, and
+   * an empty frame says little of what the flight height will see: the
+   * guard gets neither (they still count as perception). A box in full
+   * view is ranged by its height, which the camera's height does not
+   * change, and the guard gets it: with none of the climb's frames it
+   * started to fly blind, its first level frame still 0.3 s old (a large
+   * 0.6 m in front went unseen and was hit), and it turned late round what
+   * it then saw. The paper mode reads only the box's width, and gets every
+   * frame as it always has. */
   const bool from_climb =
       sm->planner.cfg.mode == PLANNER_MODE_GUARD &&
       (sm->climbing || ((sm->state == SM_STATE_HOVERING || sm->state == SM_STATE_READY) &&
                         (int32_t)(capture_ms - sm->level_since_ms) < 0));
-  if (!from_climb &&
+  const bool withheld =
+      from_climb && (det->obstacle_class == NAV_CLASS_NONE ||
+                     !planner_box_in_full_view(det->xm, det->ym, det->xM, det->yM,
+                                               (float)det->img_w, (float)det->img_h));
+  if (!withheld &&
       planner_observe(&sm->planner, det->obstacle_class, det->xm, det->ym, det->xM,
                       det->yM, (float)det->img_w, (float)det->img_h, det->score,
                       capture_ms) != PLANNER_OK) {

@@ -427,3 +427,20 @@ def test_guard_outputs_are_finite_and_bounded(script, waypoints):
             assert out.v_rep in (-1.0, 0.0, 1.0)
             assert -180.0 < out.psi_r <= 180.0 and -180.0 < out.psi_rep <= 180.0
         assert len(planner.discs()) <= lib.PLANNER_MEMORY_SLOTS
+
+
+@pytest.mark.parametrize(
+    ("box", "whole"),
+    [
+        ((0.6, 4.1, 323.4, 239.9), True),  # just clear of every border
+        ((0.5, 50.0, 100.0, 100.0), False),  # left side within 0.5 px
+        ((10.0, 50.0, 323.5, 100.0), False),  # right side
+        ((10.0, 4.0, 100.0, 100.0), False),  # top within 4 px
+        ((10.0, 50.0, 100.0, 240.0), False),  # bottom
+    ],
+)
+def test_a_box_in_full_view_touches_no_border_as_the_guard_counts_them(box, whole):
+    """The state machine asks this of the climb's boxes (sm.c): the same
+    borders (GUARD_EDGE_PX at the sides, GUARD_EDGE_V_PX at the top and
+    bottom) that decide how the guard ranges a box."""
+    assert lib.planner_box_in_full_view(*box, *IMG) == int(whole)

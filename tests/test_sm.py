@@ -741,30 +741,41 @@ def _discs(d: Drone) -> int:
     return sum(disc.active for disc in d.sm._sm.planner.guard.discs)
 
 
-def test_frames_of_the_climb_do_not_reach_the_guard():
-    """Seen from below the flight height, a box would be ranged from its width
-    and placed short (planner.h): in guard mode a frame captured before the
-    climb ended is perception (it keeps the drone from holding) but not the
-    planner's. The paper mode gets it."""
+def test_frames_of_the_climb_reach_the_guard_only_with_the_box_in_full_view():
+    """Seen from below the flight height, a box cut at its top would be ranged
+    from its width and placed short (planner.h): in guard mode such a frame
+    captured before the climb ended is perception (it keeps the drone from
+    holding) but not the planner's, and neither is an empty one. A box in
+    full view is ranged by its height, which the camera's height does not
+    change: the guard gets it, and knows what stands in front before it
+    flies. The paper mode gets every frame."""
     guard = Drone(StateMachine(planner=PlannerConfig.default(PlannerMode.GUARD)))
     paper = Drone()
-    wide = Detection(1, 0, ObstacleClass.LARGE, 0.9, 10.0, 10.0, 314.0, 230.0, 324, 244)
+    cut = Detection(1, 0, ObstacleClass.LARGE, 0.9, 10.0, 0.0, 314.0, 230.0, 324, 244)
     for d in (guard, paper):
         assert d.command(CommandKind.TAKEOFF) == 0
         d.until(lambda d: d.sm.climbing)
-        assert d.send(wide.serialize()) == 0  # accepted
+        assert d.send(cut.serialize()) == 0  # accepted
     assert _discs(guard) == 0  # ...but not placed
     assert paper.sm._sm.planner.safety <= 0.5  # ...observed as ever
     d = guard
+    whole = dataclasses.replace(cut, frame_seq=2, ym=4.5, obstacle_class=ObstacleClass.CUBE)
+    assert d.send(whole.serialize()) == 0
+    assert _discs(d) == 1  # in full view: placed during the climb
+    empty = Detection(3, 0, ObstacleClass.NONE, 0.0, 0.0, 0.0, 0.0, 0.0, 324, 244)
+    before = bytes(ffi.buffer(ffi.addressof(d.sm._sm.planner.guard)))
+    for seq in range(3, 3 + d.sm._sm.planner.cfg.forget_frames + 1):
+        assert d.send(dataclasses.replace(empty, frame_seq=seq).serialize()) == 0
+    assert bytes(ffi.buffer(ffi.addressof(d.sm._sm.planner.guard))) == before  # nothing forgotten
     d.until(lambda d: d.sm.state == State.HOVERING)
     d.tick(5)
     climb_ms = d.now - d.sm._sm.level_since_ms + 100  # captured 0.1 s before the height
-    late = dataclasses.replace(wide, frame_seq=2, age_ms=climb_ms)
+    late = dataclasses.replace(cut, frame_seq=20, age_ms=climb_ms, xm=180.0, xM=300.0)
     assert d.send(late.serialize()) == 0
-    assert _discs(d) == 0
-    level = dataclasses.replace(wide, frame_seq=3, age_ms=0)
-    assert d.send(level.serialize()) == 0
     assert _discs(d) == 1
+    level = dataclasses.replace(late, frame_seq=21, age_ms=0)
+    assert d.send(level.serialize()) == 0
+    assert _discs(d) == 2
 
 
 def test_the_detections_score_reaches_the_guard():
