@@ -338,6 +338,9 @@ static float wrap_deg(float a) {
 /* A box cut at the top or bottom, and so ranged by its width, whose side is
  * this close to the border (px) may be cut there too: it places no disc. */
 #define GUARD_NEAR_SIDE_PX 8.0f
+/* A box in full view narrower than this share of what the class's narrowest
+ * side makes at the depth its height gives is a sliver: it places no disc. */
+#define GUARD_SLIVER 0.5f
 /* In-view test for forgetting: inside the view by this much, and a disc
  * surface between these distances (nearer, its base may be out of view). */
 #define GUARD_VIEW_INSET_DEG 10.0f
@@ -626,14 +629,25 @@ static void guard_observe_box(planner_t *p, int cls, float xm, float ym, float x
    * 3 px of jitter, such discs closed both ways round a `gap`'s pair). */
   planner_disc_t *d;
   const bool cut_badly = cut.vertical && (cut.near_left || cut.near_right);
-  if (cut_badly && match >= 0) {
+  /* A box in full view is at least as wide as the class's narrowest side at
+   * the depth its height gives (height x narrowest / the class's height in
+   * px, at any rotation). Much narrower, it is a sliver of an obstacle
+   * mostly hidden behind another (the rest of it anywhere behind that one):
+   * the sliver's centre is not the obstacle's, and a disc placed there,
+   * 0.6 m off, had closed the way round a row. It counts as a box cut
+   * badly does. */
+  const float narrowest = minf(cfg->class_width[keep], cfg->class_depth[keep]);
+  const bool sliver = full_view && (xM - xm) * cfg->class_height[keep] <
+                                       GUARD_SLIVER * (yM - ym) * narrowest;
+  const bool ranges_badly = cut_badly || sliver;
+  if (ranges_badly && match >= 0) {
     d = &g->discs[match];
     d->seen_ms = capture_ms;
     d->misses = 0;
     return;
   }
-  if (cut_badly && !(cut.near_left && cut.near_right)) {
-    return; /* from beside: nothing new */
+  if (ranges_badly && !(cut.near_left && cut.near_right)) {
+    return; /* from beside, or mostly hidden: nothing new */
   }
   if (match < 0 && score < cfg->new_score) {
     return; /* a weak box: the detector's false alarms score low */

@@ -39,7 +39,13 @@
  *          as cut by a side within 8 px of it: a detector's edges are a few
  *          px off, and a sliver of an obstacle cut by the border, taken for
  *          its whole width, was ranged 1-2 m too far (with 3 px of jitter
- *          such discs closed both ways round a pair of obstacles).
+ *          such discs closed both ways round a pair of obstacles). A box in
+ *          full view narrower than half what the class's narrowest side
+ *          makes at the depth its height gives (its height in px x that
+ *          side / the class's height) is a sliver of an obstacle mostly
+ *          hidden behind another, its centre not the obstacle's (a disc so
+ *          placed lay 0.6 m off and closed the way round a row): it also
+ *          only keeps a disc it matches alive.
  *  [guard] the obstacle is a disc: centre range + (width + depth) / pi
  *          along the box's bearing (the box ranges the nearest edge; the
  *          centre lies half the depth beyond it face-on, half the diagonal

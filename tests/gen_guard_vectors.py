@@ -479,6 +479,28 @@ def near_side(seed: int) -> Scenario:
     return sc
 
 
+def sliver(seed: int) -> Scenario:
+    """A cube ahead seen first as a sliver in full view (8 px wide, 50 px
+    tall: a cube's narrowest side makes 50 px at that depth), the rest of it
+    hidden as behind another obstacle: it places nothing. Then whole, which
+    places the disc, and as a sliver again, which keeps the disc alive
+    where it is."""
+    sc = Scenario(
+        "sliver",
+        [(4.0, 0.0)],
+        seed=seed,
+        must=("sliver_ranges_nothing", "cut_box_places_nothing", "cut_box_keeps_disc"),
+    )
+    sc.pose(u32(sc.t - 50), 0.0, 0.0, 0.0)
+    see(sc, 0, (148.0, 97.0, 156.0, 147.0), (0.0, 0.0, 0.0))
+    hold(sc, 0.0, 0.0, 0.0, 2)
+    see(sc, 0, (127.0, 97.0, 177.0, 147.0), (0.0, 0.0, 0.0))
+    hold(sc, 0.0, 0.0, 0.0, 2)
+    see(sc, 0, (160.0, 97.0, 168.0, 147.0), (0.0, 0.0, 0.0))
+    hold(sc, 0.0, 0.0, 0.0, 2)
+    return sc
+
+
 def placed_twice(seed: int) -> Scenario:
     """A large box first ranged too far, then seen 0.5 m nearer: too far
     apart to refine the first disc, the new one holds the first's centre
@@ -946,6 +968,7 @@ SCENARIOS = [
     (tall_column, 23),
     (placed_twice, 24),
     (near_side, 30),
+    (sliver, 31),
     (wide_boxes, 29),
     (functools.partial(box_fills_view, 2), 6),
     (functools.partial(box_fills_view, 3), 7),

@@ -43,6 +43,7 @@ RISK_NEAR_M = 0.5
 EDGE_PX = 0.5  # a side edge this close to the border counts as cut
 EDGE_V_PX = 4.0  # ... a top or bottom edge this close
 NEAR_SIDE_PX = 8.0  # ranged by its width, a box with a side this close places nothing
+SLIVER = 0.5  # a box in full view under this share of its narrowest side's width places nothing
 FACE_ON = 0.9  # a box this share of its class's width across at its nearest edge is face-on
 VIEW_INSET_DEG = 10.0  # "well inside the view"
 VIEW_NEAR_M = 0.4
@@ -487,11 +488,21 @@ class GuardPlanner:
         fills_view = near_left and near_right
         if cut_vertical and near_side and not (xm <= EDGE_PX or xM >= img_w - EDGE_PX):
             self.covers.add("near_side_ranges_nothing")
-        if match < 0 and near_side and cut_vertical and not fills_view:
-            # Beside an obstacle: ranges nothing well, places nothing.
+        # In full view, a box narrower than half what the class's narrowest
+        # side makes at the depth its height gives is a sliver of an obstacle
+        # mostly hidden behind another: it ranges nothing well either.
+        sliver = False
+        if in_full_view:
+            narrowest = min(cfg.class_width[keep], cfg.class_depth[keep])
+            wide_enough = SLIVER * (yM - ym) * narrowest / cfg.class_height[keep]
+            sliver = self.margins.lt(xM - xm, wide_enough, "sliver")
+        if sliver:
+            self.covers.add("sliver_ranges_nothing")
+        if match < 0 and (sliver or (near_side and cut_vertical)) and not fills_view:
+            # Beside an obstacle, or mostly hidden: ranges nothing well, places nothing.
             self.covers.add("cut_box_places_nothing")
             return
-        if match >= 0 and near_side and cut_vertical:
+        if match >= 0 and (sliver or (near_side and cut_vertical)):
             # Ranges nothing well: keeps the disc it matches alive, in place.
             d = self.discs[match]
             d.seen_ms = u32(capture_ms)

@@ -36,6 +36,7 @@ BEHAVIOURS = {
     "cut_by_left_edge",
     "cut_by_right_edge",
     "box_fills_view",
+    "sliver_ranges_nothing",
     "front_corners_held",
     "two_side_by_side",
     "askew_average",
