@@ -478,10 +478,14 @@ static box_cuts_t box_cuts(float xm, float ym, float xM, float yM, float img_w,
   return cut;
 }
 
+/* A box touching none of the borders: ranged by its height, centred on itself. */
+static bool in_full_view(box_cuts_t cut) {
+  return !cut.left && !cut.right && !cut.vertical;
+}
+
 int planner_box_in_full_view(float xm, float ym, float xM, float yM, float img_w,
                              float img_h) {
-  const box_cuts_t cut = box_cuts(xm, ym, xM, yM, img_w, img_h);
-  return !cut.left && !cut.right && !cut.vertical;
+  return in_full_view(box_cuts(xm, ym, xM, yM, img_w, img_h));
 }
 
 /* Where a box puts an obstacle of class cls: the centre, world frame. */
@@ -607,7 +611,7 @@ static void guard_observe_box(planner_t *p, int cls, float xm, float ym, float x
    * and cut is called a cube; a cube up close, a large): it, or a box less
    * confident than the disc's best, is placed as the disc's class and
    * leaves it as it is. */
-  const bool full_view = !cut.left && !cut.right && !cut.vertical;
+  const bool full_view = in_full_view(cut);
   const bool sets_class = full_view && (match < 0 || score > g->discs[match].score);
   int keep = cls;
   if (match >= 0 && !sets_class && g->discs[match].cls != cls) {

@@ -370,6 +370,16 @@ def hold(sc: Scenario, x: float, y: float, yaw: float, ticks: int, tick_ms: int 
         sc.t = u32(sc.t + tick_ms)
 
 
+def see_from_the_origin(sc: Scenario, cls: int, boxes, frames: int = 1) -> None:
+    """A drone hovering at the origin since before the first capture sees
+    each box in turn, frames times, then holds for two ticks."""
+    sc.pose(u32(sc.t - 50), 0.0, 0.0, 0.0)
+    for box in boxes:
+        for _ in range(frames):
+            see(sc, cls, box, (0.0, 0.0, 0.0))
+        hold(sc, 0.0, 0.0, 0.0, 2)
+
+
 def see(sc: Scenario, cls: int, box, pose, lag_ms=50, score=0.9) -> None:
     """One control tick at a fixed pose with a frame's box, captured lag_ms
     before."""
@@ -469,13 +479,7 @@ def near_side(seed: int) -> Scenario:
         seed=seed,
         must=("near_side_ranges_nothing", "cut_box_places_nothing", "range_from_width"),
     )
-    sc.pose(u32(sc.t - 50), 0.0, 0.0, 0.0)
-    for _ in range(2):
-        see(sc, 0, (233.0, 60.0, 319.0, 244.0), (0.0, 0.0, 0.0))
-    hold(sc, 0.0, 0.0, 0.0, 2)
-    for _ in range(2):
-        see(sc, 0, (218.0, 60.0, 304.0, 244.0), (0.0, 0.0, 0.0))
-    hold(sc, 0.0, 0.0, 0.0, 2)
+    see_from_the_origin(sc, 0, [(233.0, 60.0, 319.0, 244.0), (218.0, 60.0, 304.0, 244.0)], 2)
     return sc
 
 
@@ -491,13 +495,8 @@ def sliver(seed: int) -> Scenario:
         seed=seed,
         must=("sliver_ranges_nothing", "cut_box_places_nothing", "cut_box_keeps_disc"),
     )
-    sc.pose(u32(sc.t - 50), 0.0, 0.0, 0.0)
-    see(sc, 0, (148.0, 97.0, 156.0, 147.0), (0.0, 0.0, 0.0))
-    hold(sc, 0.0, 0.0, 0.0, 2)
-    see(sc, 0, (127.0, 97.0, 177.0, 147.0), (0.0, 0.0, 0.0))
-    hold(sc, 0.0, 0.0, 0.0, 2)
-    see(sc, 0, (160.0, 97.0, 168.0, 147.0), (0.0, 0.0, 0.0))
-    hold(sc, 0.0, 0.0, 0.0, 2)
+    slivers = [(148.0, 97.0, 156.0, 147.0), (160.0, 97.0, 168.0, 147.0)]
+    see_from_the_origin(sc, 0, [slivers[0], (127.0, 97.0, 177.0, 147.0), slivers[1]])
     return sc
 
 
