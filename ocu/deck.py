@@ -21,6 +21,7 @@ from collections.abc import AsyncIterator, Callable, Sequence
 from dataclasses import dataclass, field
 from typing import Any, Literal, TypeVar
 
+from .aio import wait_for
 from .cpx import (
     CPXParser,
     CPXStats,
@@ -173,11 +174,11 @@ class _Connection:
         """Read until EOF, a silent link, an error or cancellation; always finishes the
         parser (a cut frame is dropped and counted)."""
         try:
-            # Checked each turn because asyncio.wait_for() before Python 3.12 can swallow
-            # a cancellation that races with a completed read.
+            # Checked each turn as well: asyncio's wait_for before Python 3.12
+            # swallowed a cancellation that raced with a completed read.
             while not self.stopping():
                 try:
-                    data = await asyncio.wait_for(self.reader.read(READ_SIZE), self.silence_timeout)
+                    data = await wait_for(self.reader.read(READ_SIZE), self.silence_timeout)
                 except asyncio.TimeoutError:
                     self.timed_out = True
                     self.end_reason = f"silent for {self.silence_timeout:.1f} s"
@@ -350,13 +351,13 @@ class DeckClient:
         delay = self.backoff.delay(attempt, self._rng)
         assert self._closed_event is not None
         with contextlib.suppress(asyncio.TimeoutError):
-            await asyncio.wait_for(self._closed_event.wait(), delay)
+            await wait_for(self._closed_event.wait(), delay)
 
     async def _run(self) -> None:
         attempt = 0
         while not self._closing:
             try:
-                reader, writer = await asyncio.wait_for(
+                reader, writer = await wait_for(
                     asyncio.open_connection(self.host, self.port), self.connect_timeout
                 )
             except (OSError, asyncio.TimeoutError) as exc:
@@ -697,7 +698,7 @@ class FrameStreamer(SingleClientServer):
                 if delay < -period:
                     deadline = loop.time()  # fell behind (slow client): do not burst
                 with contextlib.suppress(asyncio.TimeoutError):
-                    await asyncio.wait_for(asyncio.shield(gone), max(0.0, delay))
+                    await wait_for(asyncio.shield(gone), max(0.0, delay))
         finally:
             gone.cancel()
             with contextlib.suppress(asyncio.CancelledError, ConnectionError, OSError):

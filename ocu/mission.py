@@ -20,6 +20,7 @@ import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 
+from ocu.aio import wait_for
 from ocu.firmware import CommandResult, Event, State, StateFlag
 from ocu.protocol import (
     Command,
@@ -276,7 +277,7 @@ class DroneLink:
 
         try:
             async with self._changed:
-                await asyncio.wait_for(self._changed.wait_for(ready), timeout)
+                await wait_for(self._changed.wait_for(ready), timeout)
         except TimeoutError:
             raise MissionError(f"timed out after {timeout:.1f} s waiting for {what}") from None
         if self._failure is not None:

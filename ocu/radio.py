@@ -63,6 +63,7 @@ from dataclasses import dataclass
 from types import TracebackType
 from typing import TYPE_CHECKING, Any, Protocol, TypeVar, runtime_checkable
 
+from ocu.aio import wait_for
 from ocu.crtp_udp import APP_CHANNEL, APP_PORT, CRTP_MAX_PAYLOAD, DelayLine, Impairment
 
 if TYPE_CHECKING:
@@ -335,7 +336,7 @@ class _LinkBase:
         """Next app-channel packet. asyncio.TimeoutError after timeout seconds."""
         if timeout is None:
             return await self._inbox.get()
-        return await asyncio.wait_for(self._inbox.get(), timeout)
+        return await wait_for(self._inbox.get(), timeout)
 
     def __aiter__(self) -> AsyncIterator[bytes]:
         return self._iterate()

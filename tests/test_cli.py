@@ -256,7 +256,7 @@ async def test_sigterm_lands_the_drone_and_writes_the_summary(tmp_path):
     assert (folder / "summary.json").is_file()
     events = [json.loads(line) for line in (folder / "events.jsonl").read_text().splitlines()]
     messages = [e["message"] for e in events]
-    assert "mission aborted: operator stop (SIGTERM)" in messages, messages
+    assert "mission aborted: operator stop (SIGTERM)" in messages, "\n".join(messages)
     assert "stop" in messages  # the STOP command went out
 
 

@@ -34,6 +34,7 @@ from typing import Any
 
 import numpy as np
 
+from ocu.aio import wait_for
 from ocu.cpx import IMAGE_HEADER_PACKET_LENGTH, LENGTH_PREFIX_SIZE, FrameFormat, encode_frame
 from ocu.deck import SingleClientServer
 from ocu.sim.timing import FrameSchedule, LinkTiming, ScheduledFrame
@@ -310,7 +311,7 @@ class SimDeck(SingleClientServer):
         delay = t - self.clock()
         if delay > 0:
             with contextlib.suppress(asyncio.TimeoutError):
-                await asyncio.wait_for(asyncio.shield(gone), delay)
+                await wait_for(asyncio.shield(gone), delay)
         return not gone.done() and not self._closing
 
 

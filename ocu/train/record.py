@@ -31,6 +31,8 @@ from typing import Any
 import cv2
 import numpy as np
 
+from ocu.aio import wait_for
+
 __all__ = ["NoFrames", "cli", "get_args_parser", "main", "record_frames", "split_coco"]
 
 log = logging.getLogger(__name__)
@@ -115,7 +117,7 @@ async def record_frames(
             limits = [t for t in (end, first_end if not seen else None) if t is not None]
             timeout = max(0.0, min(limits) - time.monotonic()) if limits else None
             try:
-                frame = await asyncio.wait_for(iterator.__anext__(), timeout)
+                frame = await wait_for(iterator.__anext__(), timeout)
             except StopAsyncIteration:
                 break
             except asyncio.TimeoutError:

@@ -43,6 +43,7 @@ from urllib.parse import urlsplit
 
 from aiohttp import WSMsgType, web
 
+from ocu.aio import wait_for
 from ocu.mission import OPERATOR_COMMANDS
 from ocu.view.model import (
     DEFAULT_HOST,
@@ -417,7 +418,7 @@ class ViewServer:
         assert self._frame_sent is not None
         self._frame_sent.clear()
         with contextlib.suppress(asyncio.TimeoutError):  # not TimeoutError on 3.10
-            await asyncio.wait_for(self._frame_sent.wait(), max_wait_s)
+            await wait_for(self._frame_sent.wait(), max_wait_s)
 
     # -- WebSocket
 
@@ -485,13 +486,13 @@ class ViewServer:
                 message, client.pending = client.pending, None
                 if message is None:
                     continue
-                await asyncio.wait_for(client.ws.send_str(message), self.send_timeout_s)
+                await wait_for(client.ws.send_str(message), self.send_timeout_s)
                 client.stats.sent += 1
                 if transport is not None:
                     buffered = transport.get_write_buffer_size()
                     client.stats.max_buffered = max(client.stats.max_buffered, buffered)
                     if buffered > 0:  # not read yet: wait until it is, or drop it
-                        await asyncio.wait_for(self._drained(client), self.send_timeout_s)
+                        await wait_for(self._drained(client), self.send_timeout_s)
         except (TimeoutError, asyncio.TimeoutError):
             self.stats.clients_dropped += 1
             log.warning(

@@ -36,6 +36,8 @@ from collections.abc import Awaitable, Callable
 from pathlib import Path
 from typing import TextIO
 
+from ocu.aio import wait_for
+
 log = logging.getLogger(__name__)
 
 # The console line the stabilizer prints once the gyro is calibrated and the loop starts.
@@ -184,14 +186,14 @@ class Cf2Process:
                 with contextlib.suppress(ProcessLookupError):
                     proc.send_signal(signal.SIGTERM)
                 try:
-                    await asyncio.wait_for(proc.wait(), grace)
+                    await wait_for(proc.wait(), grace)
                 except asyncio.TimeoutError:
                     with contextlib.suppress(ProcessLookupError):
                         proc.kill()
                     await proc.wait()
             if self._reader is not None:
                 with contextlib.suppress(asyncio.TimeoutError, asyncio.CancelledError):
-                    await asyncio.wait_for(self._reader, 2.0)
+                    await wait_for(self._reader, 2.0)
             if self._log_file is not None:
                 self._log_file.write(f"--- exit {proc.returncode}\n")
         self._reader = None
@@ -274,7 +276,7 @@ class Cf2Process:
                 return None
             self._line_event.clear()
             with contextlib.suppress(asyncio.TimeoutError):
-                await asyncio.wait_for(self._line_event.wait(), min(left, 0.5))
+                await wait_for(self._line_event.wait(), min(left, 0.5))
 
     async def start_until_booted(
         self,

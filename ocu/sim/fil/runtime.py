@@ -23,6 +23,7 @@ from collections.abc import Callable, Iterable, Sequence
 from pathlib import Path
 from typing import Any
 
+from ocu.aio import wait_for
 from ocu.firmware import Event, Pose, State, StateFlag
 from ocu.protocol import ProtocolError, parse_downlink
 from ocu.protocol import State as StateMsg
@@ -220,7 +221,7 @@ class FilBackend:
                 timeout=self.boot_timeout_s, attempts=self.boot_attempts
             )
             # The estimator and the app need the sensor stream a moment more.
-            await asyncio.wait_for(self.bridge.calibrated.wait(), self.boot_timeout_s)
+            await wait_for(self.bridge.calibrated.wait(), self.boot_timeout_s)
             if self.client is not None:
                 self.client.uri = self.radio_uri
                 await asyncio.to_thread(self.client.connect)
