@@ -168,17 +168,29 @@ async def sample_truth(backend: FilBackend, seconds: float) -> list[object]:
     return out
 
 
-async def hover(backend: FilBackend, pilot: Pilot) -> float:
-    """Takes off to HEIGHT; returns the seconds from TAKEOFF to the height."""
+@dataclasses.dataclass(frozen=True)
+class Takeoff:
+    """How long a takeoff's two parts took, s (wall clock)."""
+
+    preflight_s: float  # TAKEOFF sent to the climb's start: the estimator's reset and settling
+    climb_s: float  # the climb's start to within 0.1 m of the height
+
+
+async def hover(backend: FilBackend, pilot: Pilot) -> Takeoff:
+    """Takes off to HEIGHT and waits for HOVERING."""
     pilot.perceive()  # keeps the link alive, as the OCU's detections do
+    t0 = time.monotonic()
     assert await pilot.command(CommandKind.TAKEOFF, HEIGHT) == CommandResult.ACCEPTED
-    took = await truth_until(backend, lambda s: abs(s.truth.z - HEIGHT) <= 0.1, 8.0)
-    assert took is not None, (
+    # AIRBORNE: the pre-flight check passed and the climb began (sm.c's begin_climb).
+    await pilot.wait(lambda s: bool(s.flags & StateFlag.AIRBORNE), 5.0)
+    preflight = time.monotonic() - t0
+    climb = await truth_until(backend, lambda s: abs(s.truth.z - HEIGHT) <= 0.1, 8.0)
+    assert climb is not None, (
         f"never reached the takeoff height: z {backend.bridge.snapshot().truth.z:.3f} m, "
         f"state {pilot.state}, console tail {list(backend.process.lines)[-8:]}"
     )
     await pilot.wait(lambda s: s.state == State.HOVERING, 5.0)
-    return took
+    return Takeoff(preflight, climb)
 
 
 @dataclasses.dataclass
@@ -230,15 +242,22 @@ def fil_log(message: str) -> None:
     print(f"[fil] {message}", file=sys.stderr)
 
 
-async def test_takeoff_reaches_the_commanded_height_within_3_s_and_hovers(tmp_path):
+async def test_takeoff_climbs_to_the_commanded_height_within_2_s_and_hovers(tmp_path):
+    """TAKEOFF resets the estimator, then climbs at 0.4 m/s once it has settled
+    (sm.c). The climb is the firmware's to keep. The settling also waits on
+    the host (the whole takeoff once took 3.55 s on a loaded CI host, 1.7 s
+    here) and is bounded by the pre-flight timeout, past which the app gives
+    the takeoff up."""
     async with fil_drone(tmp_path) as (_runtime, backend, pilot):
         took = await hover(backend, pilot)
         zs = [s.truth.z for s in await sample_truth(backend, 2.0)]
         fil_log(
-            f"takeoff to {HEIGHT} m in {took:.2f} s (estimator reset and settling included); "
+            f"takeoff to {HEIGHT} m: pre-flight (estimator reset and settling) "
+            f"{took.preflight_s:.2f} s, climb {took.climb_s:.2f} s; "
             f"hover z {min(zs):.3f}..{max(zs):.3f} m; cf2 starts {backend.boot_starts}"
         )
-        assert took <= 3.0
+        assert took.preflight_s < 3.0  # sm_config_default's preflight_timeout_ms
+        assert took.climb_s <= 2.0
         assert max(abs(z - HEIGHT) for z in zs) <= 0.1
         assert pilot.state is not None and StateFlag.AIRBORNE in StateFlag(pilot.state.flags)
 
@@ -435,6 +454,35 @@ async def test_the_paper_scenario_is_flown_to_b_through_the_real_firmware(tmp_pa
     )
     assert result.ok, (o, result.report.drones[0].result if result.report.drones else None)
     assert (result.folder / "cf2.log").is_file() and (result.folder / "topview.png").is_file()
+
+
+async def test_a_cf2_that_hangs_after_its_boot_is_booted_again(tmp_path):
+    """cf2 frozen (SIGSTOP) between its boot and cflib's connection: the
+    backend's cflib client times out, cf2 is killed and booted again, and the
+    client connects to the new one."""
+    config = SimConfig(scenario=EMPTY, deck_port=0, radio_port=0)
+    backend = FilBackend(config, fil_support.cf2_build().exe, tmp_path, connect_timeout_s=4.0)
+    boot = backend._boot
+
+    async def boot_then_hang() -> None:
+        await boot()
+        if backend.boot_starts == 1:
+            os.kill(backend.process.pids[-1], signal.SIGSTOP)
+
+    backend._boot = boot_then_hang  # type: ignore[method-assign]
+    runtime = SimRuntime(config, backend=backend)
+    await runtime.start()
+    try:
+        assert backend.boot_starts == 2
+        assert len(set(backend.process.pids)) == 2
+        t0 = time.monotonic()
+        while backend.client.rows == 0:  # the firmware's log reaches the new client
+            assert time.monotonic() - t0 < 5.0, "no firmware log rows after the reboot"
+            await asyncio.sleep(0.05)
+    finally:
+        await runtime.stop()
+    log = (tmp_path / "cf2.log").read_text()
+    assert "--- start 2" in log
 
 
 async def _fly_through_cf2(scenario, tmp_path, what: str):

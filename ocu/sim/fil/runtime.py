@@ -47,6 +47,8 @@ HISTORY_EVERY = 10  # ticks between two history samples (as SimDrone's default)
 #: 1-2 s; past this it is restarted (the SITL boot hang, docs/firmware.md).
 BOOT_TIMEOUT_S = 8.0
 BOOT_ATTEMPTS = 3
+#: cflib's connection (TOCs, then the app's params) normally takes 2-3 s.
+CONNECT_TIMEOUT_S = 20.0
 
 
 class ReportedState:
@@ -176,17 +178,20 @@ class FilBackend:
         boot_timeout_s: float = BOOT_TIMEOUT_S,
         boot_attempts: int = BOOT_ATTEMPTS,
         firmware_client: bool = True,
+        connect_timeout_s: float = CONNECT_TIMEOUT_S,
     ) -> None:
         """``firmware_client``: connect a cflib client beside the OCU that sets
         the app's params from ``config.planner`` and logs the firmware's
         variables to ``firmware_log.csv`` (ocu.sim.fil.fwlog); it costs the TOC
         download, a second or two after the boot. Without it the app flies its
-        default parameters."""
+        default parameters. A cf2 that does not answer that client within
+        ``connect_timeout_s`` is booted once more."""
         self.config = config
         self.cf2_path = Path(cf2)
         self.run_dir = Path(run_dir)
         self.boot_timeout_s = boot_timeout_s
         self.boot_attempts = boot_attempts
+        self.connect_timeout_s = connect_timeout_s
         self.onboard = ReportedState()
         self.bridge = FilBridge(
             index,
@@ -200,7 +205,7 @@ class FilBackend:
         )
         self.drone = FilDrone(self.bridge, config.drone)
         self.process: Cf2Process | None = None
-        self.boot_starts = 0  # cf2 starts the boot took (1 = no restart)
+        self.boot_starts = 0  # cf2 starts the boots took (1 = no restart)
         self.client: FirmwareClient | None = None
         if firmware_client:
             params = app_params(config.planner_overrides())
@@ -217,14 +222,25 @@ class FilBackend:
         await self.bridge.start()
         self.process = Cf2Process(self.cf2_path, self.bridge.sim_port, self.run_dir)
         try:
-            self.boot_starts = await self.process.start_until_booted(
-                timeout=self.boot_timeout_s, attempts=self.boot_attempts
-            )
-            # The estimator and the app need the sensor stream a moment more.
-            await wait_for(self.bridge.calibrated.wait(), self.boot_timeout_s)
+            await self._boot()
             if self.client is not None:
                 self.client.uri = self.radio_uri
-                await asyncio.to_thread(self.client.connect)
+                try:
+                    await asyncio.to_thread(self.client.connect, self.connect_timeout_s)
+                except ConnectionError as exc:
+                    # A booted cf2 that never answered cflib (seen once in a
+                    # full test run, its cause not found): one more boot.
+                    st = self.bridge.stats()
+                    log.warning(
+                        "%s (CRTP to cf2 %d, from cf2 %d, worst IMU gap %.3f s); restarting cf2",
+                        exc,
+                        st.to_firmware,
+                        st.to_radio,
+                        st.worst_gap_s,
+                    )
+                    await self.process.close()
+                    await self._boot()
+                    await asyncio.to_thread(self.client.connect, self.connect_timeout_s)
         except BaseException:
             await self.stop()
             raise
@@ -234,6 +250,15 @@ class FilBackend:
             self.radio_uri,
         )
         return asyncio.get_running_loop().create_task(self._tick(on_tick))
+
+    async def _boot(self) -> None:
+        assert self.process is not None
+        self.bridge.calibrated.clear()
+        self.boot_starts += await self.process.start_until_booted(
+            timeout=self.boot_timeout_s, attempts=self.boot_attempts
+        )
+        # The estimator and the app need the sensor stream a moment more.
+        await wait_for(self.bridge.calibrated.wait(), self.boot_timeout_s)
 
     async def _tick(self, on_tick: Callable[[], None]) -> None:
         loop = asyncio.get_running_loop()
