@@ -49,6 +49,9 @@ BOOT_TIMEOUT_S = 8.0
 BOOT_ATTEMPTS = 3
 #: cflib's connection (TOCs, then the app's params) normally takes 2-3 s.
 CONNECT_TIMEOUT_S = 20.0
+#: cf2's stabilizer sends the motors about 500 times a second, on the ground
+#: too; this long without one, cf2 has hung (the flight cannot go on).
+HUNG_S = 2.0
 
 
 class ReportedState:
@@ -232,11 +235,13 @@ class FilBackend:
                     # full test run, its cause not found): one more boot.
                     st = self.bridge.stats()
                     log.warning(
-                        "%s (CRTP to cf2 %d, from cf2 %d, worst IMU gap %.3f s); restarting cf2",
+                        "%s (CRTP to cf2 %d, from cf2 %d, worst IMU gap %.3f s, %s); "
+                        "restarting cf2",
                         exc,
                         st.to_firmware,
                         st.to_radio,
                         st.worst_gap_s,
+                        "hung" if await self.stalled() else "still sending its motors",
                     )
                     await self.process.close()
                     await self._boot()
@@ -251,6 +256,13 @@ class FilBackend:
         )
         return asyncio.get_running_loop().create_task(self._tick(on_tick))
 
+    async def stalled(self, window_s: float = 0.5) -> bool:
+        """cf2 sent no motor packet for ``window_s``: its stabilizer, which
+        sends them at about 500 Hz from the boot on, has stopped (a hung cf2)."""
+        before = self.bridge.stats().motors_received
+        await asyncio.sleep(window_s)
+        return self.bridge.stats().motors_received == before
+
     async def _boot(self) -> None:
         assert self.process is not None
         self.bridge.calibrated.clear()
@@ -263,6 +275,7 @@ class FilBackend:
     async def _tick(self, on_tick: Callable[[], None]) -> None:
         loop = asyncio.get_running_loop()
         next_t = loop.time()
+        last_motors, motors_at = -1, next_t
         while True:
             next_t += TICK_S
             await asyncio.sleep(max(next_t - loop.time(), 0.0))
@@ -274,6 +287,14 @@ class FilBackend:
                 )
             if not self.bridge.running:
                 raise RuntimeError(f"the FIL bridge stopped: {self.bridge.error}")
+            motors = self.bridge.stats().motors_received
+            if motors != last_motors:
+                last_motors, motors_at = motors, loop.time()
+            elif loop.time() - motors_at > HUNG_S:
+                raise RuntimeError(
+                    f"cf2 hung: no motor packet for {HUNG_S:.1f} s (its stabilizer "
+                    f"stopped); see {self.process.log_path if self.process else 'cf2.log'}"
+                )
             self.drone.sample(TICK_S)
             on_tick()
 
