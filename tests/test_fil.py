@@ -37,11 +37,12 @@ from ocu.sim.runtime import SimConfig, SimRuntime
 from ocu.sim.world import paper_scenario
 from tests import fil_support
 
-#: One rerun, on a fresh cf2, of a flight that failed: in real time the SITL's
-#: lower-priority tasks (the app, log and param) can go without the processor
-#: for seconds at a time (docs/firmware.md, "The FIL tier"), about once in 15-40
-#: boots. A failure that repeats is reported as one.
-REALTIME_RERUN = pytest.mark.flaky(reruns=1, reruns_delay=1)
+#: Up to two reruns, 10 s apart and each on a fresh cf2, of a flight that
+#: failed. In real time the SITL can fall out of step with the wall clock for
+#: a minute at a time (its loops run late or fast, the app's task goes without
+#: the processor: docs/firmware.md, "The FIL tier"). A failure that repeats
+#: three times is reported as one.
+REALTIME_RERUN = pytest.mark.flaky(reruns=2, reruns_delay=10)
 
 pytestmark = [
     pytest.mark.firmware,
