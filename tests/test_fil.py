@@ -39,9 +39,8 @@ from tests import fil_support
 
 #: Up to two reruns, 10 s apart and each on a fresh cf2, of a flight that
 #: failed. In real time the SITL can fall out of step with the wall clock for
-#: a minute at a time (its loops run late or fast, the app's task goes without
-#: the processor: docs/firmware.md, "The FIL tier"). A failure that repeats
-#: three times is reported as one.
+#: a minute at a time (its loops run late or fast: docs/firmware.md, "The FIL
+#: tier"). A failure that repeats three times is reported as one.
 REALTIME_RERUN = pytest.mark.flaky(reruns=2, reruns_delay=10)
 
 pytestmark = [
@@ -156,8 +155,8 @@ async def fil_drone(
             await pilot.wait(lambda s: bool(s.flags & StateFlag.CAN_TAKE_OFF), 30.0)
         except (MissionError, LinkError, OSError) as exc:
             # One more set-up, on a fresh cf2, only for a cf2 whose app never
-            # said a word after the boot (seen about once in 40 boots: the
-            # app's task and cflib unanswered, the stabilizer still running).
+            # said a word after the boot (about once in 15-40 boots before SITL
+            # patch 0004: the app's task starved, the stabilizer running on).
             silent = pilot.state is None
             await pilot.stop()
             await link.close()

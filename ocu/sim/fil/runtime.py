@@ -231,8 +231,9 @@ class FilBackend:
                 try:
                     await asyncio.to_thread(self.client.connect, self.connect_timeout_s)
                 except ConnectionError as exc:
-                    # A booted cf2 that never answered cflib (seen once in a
-                    # full test run, its cause not found): one more boot.
+                    # A booted cf2 that never answers cflib (its socket task
+                    # starved the param and log tasks before SITL patch 0004;
+                    # docs/firmware.md): one more boot.
                     st = self.bridge.stats()
                     log.warning(
                         "%s (CRTP to cf2 %d, from cf2 %d, worst IMU gap %.3f s, %s); "
