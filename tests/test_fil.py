@@ -13,6 +13,7 @@ from __future__ import annotations
 import asyncio
 import contextlib
 import dataclasses
+import json
 import math
 import os
 import signal
@@ -481,6 +482,8 @@ async def test_the_paper_scenario_is_flown_to_b_through_the_real_firmware(tmp_pa
     )
     assert result.ok, (o, result.report.drones[0].result if result.report.drones else None)
     assert (result.folder / "cf2.log").is_file() and (result.folder / "topview.png").is_file()
+    bridge = json.loads((result.folder / "bridge.json").read_text())
+    assert bridge["imu_sent"] > 1000 and bridge["handshakes"] == 1
 
 
 async def test_a_cf2_that_hangs_after_its_boot_is_booted_again(tmp_path):

@@ -17,6 +17,8 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
+import dataclasses
+import json
 import logging
 import math
 from collections.abc import Callable, Iterable, Sequence
@@ -304,7 +306,29 @@ class FilBackend:
             await asyncio.to_thread(self.client.close)
         if self.process is not None:
             await self.process.close()
+        self._record_bridge()
         await self.bridge.close()
+
+    def _record_bridge(self) -> None:
+        """The bridge's counters in the run folder (bridge.json), and a warning
+        where the bridge fell so far behind the wall clock that physics ran
+        without the firmware: a flight that failed then failed in the
+        simulation, not in the app."""
+        if not self.bridge.running:
+            return
+        stats = self.bridge.stats()
+        with contextlib.suppress(OSError):
+            self.run_dir.mkdir(parents=True, exist_ok=True)
+            (self.run_dir / "bridge.json").write_text(
+                json.dumps(dataclasses.asdict(stats), indent=1) + "\n"
+            )
+        if stats.skipped_steps:
+            log.warning(
+                "the FIL bridge fell more than its max lag behind the wall clock: %d physics "
+                "steps ran without an IMU packet to cf2 (longest gap between two %.3f s)",
+                stats.skipped_steps,
+                stats.worst_gap_s,
+            )
 
 
 __all__ = ["FilBackend", "FilDrone", "ReportedState"]
