@@ -25,6 +25,13 @@ HANDSHAKE = b"\xf3"
 IMU_AT_REST = bytes([0x90, 0]) + struct.pack("<6h", 0, 0, 65536 // 32, 0, 0, 0)
 
 
+#: Up to two reruns, 10 s apart and each on a fresh cf2, of a flight through
+#: cf2 that failed. In real time the SITL can fall out of step with the wall
+#: clock for a minute at a time (its loops run late or fast: docs/firmware.md,
+#: "The FIL tier"). A failure that repeats three times is reported as one.
+REALTIME_RERUN = pytest.mark.flaky(reruns=2, reruns_delay=10)
+
+
 def require(condition: bool, message: str) -> None:
     """Skips the test unless ``condition``; fails instead with CI=true."""
     if condition:

@@ -38,17 +38,11 @@ from ocu.sim.runtime import SimConfig, SimRuntime
 from ocu.sim.world import paper_scenario
 from tests import fil_support
 
-#: Up to two reruns, 10 s apart and each on a fresh cf2, of a flight that
-#: failed. In real time the SITL can fall out of step with the wall clock for
-#: a minute at a time (its loops run late or fast: docs/firmware.md, "The FIL
-#: tier"). A failure that repeats three times is reported as one.
-REALTIME_RERUN = pytest.mark.flaky(reruns=2, reruns_delay=10)
-
 pytestmark = [
     pytest.mark.firmware,
     pytest.mark.integration,
     pytest.mark.timeout(240),
-    REALTIME_RERUN,
+    fil_support.REALTIME_RERUN,
 ]
 
 LARGE = paper_scenario(ObstacleClass.LARGE)
@@ -159,9 +153,7 @@ async def fil_drone(
             # said a word after the boot (about once in 15-40 boots before SITL
             # patch 0004: the app's task starved, the stabilizer running on).
             silent = pilot.state is None
-            await pilot.stop()
-            await link.close()
-            await runtime.stop()
+            await _tear_down(runtime, link, pilot)
             if attempt == 1 and silent:
                 fil_log(f"set-up void, the app never answered after cf2's boot: {exc}")
                 continue
@@ -170,9 +162,13 @@ async def fil_drone(
     try:
         yield runtime, backend, pilot
     finally:
-        await pilot.stop()
-        await link.close()
-        await runtime.stop()
+        await _tear_down(runtime, link, pilot)
+
+
+async def _tear_down(runtime: SimRuntime, link: CflibLink, pilot: Pilot) -> None:
+    await pilot.stop()
+    await link.close()
+    await runtime.stop()
 
 
 async def truth_until(

@@ -129,7 +129,7 @@ async def test_stock_firmware_calibrates_at_1khz(tmp_path: Path) -> None:
         assert not bridge.airborne
 
 
-@pytest.mark.flaky(reruns=2, reruns_delay=10)  # real time: as tests/test_fil.py's REALTIME_RERUN
+@fil_support.REALTIME_RERUN
 async def test_stock_firmware_hovers_through_the_relay(tmp_path: Path) -> None:
     async with booted_firmware(tmp_path) as bridge:
         heights = await asyncio.to_thread(fly_hover, bridge, tmp_path / "cache")

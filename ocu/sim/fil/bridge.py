@@ -885,6 +885,11 @@ class FilBridge:
     def stats(self) -> BridgeStats:
         return _read_stats(self._stats)
 
+    @property
+    def motors_received(self) -> int:
+        """Motor packets from cf2 so far: one read, for a check at every tick."""
+        return int(self._stats[_STATS_INDEX["motors_received"]])
+
     def socket_drops(self) -> dict[str, int]:
         """Kernel receive drops on the link's four sockets (0 is what we want)."""
         s = self.stats()

@@ -262,9 +262,9 @@ class FilBackend:
     async def stalled(self, window_s: float = 0.5) -> bool:
         """cf2 sent no motor packet for ``window_s``: its stabilizer, which
         sends them at about 500 Hz from the boot on, has stopped (a hung cf2)."""
-        before = self.bridge.stats().motors_received
+        before = self.bridge.motors_received
         await asyncio.sleep(window_s)
-        return self.bridge.stats().motors_received == before
+        return self.bridge.motors_received == before
 
     async def _boot(self) -> None:
         assert self.process is not None
@@ -290,7 +290,7 @@ class FilBackend:
                 )
             if not self.bridge.running:
                 raise RuntimeError(f"the FIL bridge stopped: {self.bridge.error}")
-            motors = self.bridge.stats().motors_received
+            motors = self.bridge.motors_received
             if motors != last_motors:
                 last_motors, motors_at = motors, loop.time()
             elif loop.time() - motors_at > HUNG_S:
